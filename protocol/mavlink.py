@@ -59,7 +59,10 @@ REASONS: Final = (
     "malformed",
     "parser_error",
 )
-INPUT_REASONS: Final = ("non_finite", "non_unit_quaternion")
+INPUT_REASONS: Final = ("non_finite", "implausible_rate", "non_unit_quaternion")
+MAX_BODY_RATE_RAD_S: Final = 70.0
+"""A body rate above this on any axis is not a measurement: the largest MEMS gyro ranges
+(±4000 °/s) saturate at 69.8 rad/s, and the robot's MPC keeps it below 6 rad/s."""
 
 MAV_TYPE_ONBOARD_CONTROLLER: Final = mavlink2.MAV_TYPE_ONBOARD_CONTROLLER
 MAV_TYPE_QUADROTOR: Final = mavlink2.MAV_TYPE_QUADROTOR
@@ -396,7 +399,9 @@ class ImuDecoder:
 
     # A sample's t is the message's own timestamp (time_boot_ms, time_usec) mapped to local time
     # through the smallest transport delay seen so far (a per-message-type ClockMap), so jitter in
-    # delivery does not become jitter in t; t is never later than the receive time.
+    # delivery does not become jitter in t; t is never later than the receive time. A sample with
+    # a non-finite value, a body rate above MAX_BODY_RATE_RAD_S or a non-unit quaternion is
+    # dropped and counted in rejections by reason (INPUT_REASONS).
 
     def __init__(self, target_system: int = 1, target_component: int = 1) -> None:
         self._source = (target_system, target_component)
@@ -429,6 +434,9 @@ class ImuDecoder:
         values = np.array([*rates_frd, *(q_ned_frd or ())], dtype=float)
         if not np.all(np.isfinite(values)):
             self.rejections["non_finite"] += 1
+            return None
+        if np.max(np.abs(values[:3])) > MAX_BODY_RATE_RAD_S:
+            self.rejections["implausible_rate"] += 1
             return None
         q = None
         if q_ned_frd is not None:

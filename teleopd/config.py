@@ -325,6 +325,12 @@ class SafetyConfig(Section):
     """Robot pose older than this: failsafe, holding the last target."""
     level_hover_after_s: PositiveFloat = 0.5
     """Robot pose older than this: failsafe drops to a level hover at the last position."""
+    geofence_margin_m: NonNegFloat = 0.3
+    """Robot measured farther than this outside the geofence: robot_outside_geofence, idle."""
+    tracking_error_max_m: PositiveFloat = 1.0
+    """Robot farther than this from its target for tracking_error_for_s: tracking_diverged."""
+    tracking_error_for_s: PositiveFloat = 1.0
+    """How long the tracking error must last to raise tracking_diverged, and be gone to clear it."""
 
     @model_validator(mode="after")
     def _box(self) -> SafetyConfig:
@@ -393,6 +399,14 @@ class MpcConfig(Section):
 
     rate_hz: PositiveFloat = 100.0
     """Control tick: one MPC solve and one setpoint per tick."""
+    phase_lock: bool = True
+    """Run each control tick on a robot frame's arrival (teleopd.phase_lock); it locks only
+    when Motive's frame rate is a multiple of rate_hz (e.g. 100, 200, 300 Hz)."""
+    phase_lock_timeout_s: PositiveFloat = 0.001
+    """Locked, how long a tick waits past its frame's expected arrival before it runs with
+    the newest frame it has (a frame later than this, or lost)."""
+    phase_lock_max_step_s: PositiveFloat = 0.0001
+    """Largest change of the control tick's phase per tick (so of its interval) while locking."""
     horizon_s: PositiveFloat = 2.0
     """Prediction horizon."""
     steps: Annotated[StrictInt, Field(ge=2, le=200)] = 20
@@ -524,7 +538,7 @@ class EstimationConfig(Section):
     initial_rate_std_rad_s: PositiveFloat = 1.0
     """Uncertainty of the body rates at the first sample (the filter starts at rest)."""
     max_extrapolation_s: PositiveFloat = 0.1
-    """predict() extrapolates at most this far past the newest sample; older means invalid."""
+    """predict() extrapolates at most this far; no agreeing sample for longer: invalid, restart."""
 
 
 class RecordingConfig(Section):

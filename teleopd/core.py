@@ -1,13 +1,14 @@
 """The sans-I/O heart of teleopd: samples in with their times, a safe target pose out per tick.
 
 Feed it mocap poses (``on_mocap``) and glove flexion (``on_glove``) as they arrive, and call
-``tick(now)`` at ``modes.rate_hz``; nothing here reads a clock or a socket.
+``tick(now, link_faults)`` at ``modes.rate_hz`` with the faults the links see at the time (the
+Pilot passes the daemon's); nothing here reads a clock or a socket.
 
 Mode machine (the paper's four modes, plus ``idle`` and ``failsafe``):
 
-- ``idle`` at start: the target holds the robot's pose as first seen; before any robot pose
-  there is no target (``target_p`` is None and the fault ``no_robot_pose`` says so). The hand is
-  ignored, except by the keep-out.
+- ``idle`` at start: the target holds the robot's pose as first seen (the safety filter is
+  seeded there, as on recovery below); before any robot pose there is no target (``target_p``
+  is None and the fault ``no_robot_pose`` says so). The hand is ignored, except by the keep-out.
 - Engagement: the Operation gesture held for ``glove.hold_s`` while the hand's attitude has
   stayed within ``modes.engage`` of the robot's for ``aligned_for_s`` enters Operation. If the
   hold completes without that alignment an ``EngageRefused`` event says why, and Operation
@@ -25,28 +26,42 @@ Mode machine (the paper's four modes, plus ``idle`` and ``failsafe``):
 - A stale robot pose enters ``failsafe`` within one tick: hold the last target, then after
   ``safety.level_hover_after_s`` a level hover at the last known robot position. When the robot
   pose is fresh again the core goes to ``idle`` holding the robot's *current* pose (never back to
-  an old target, which may have been left long ago), and any gesture hold restarts.
+  an old target, which may have been left long ago): the safety filter is re-seeded there, so
+  the target is where the robot is from that tick on (moved into the geofence and out of the
+  keep-out if the robot is found outside the one or inside the other). Any gesture hold restarts.
+- Disengaging faults (``DISENGAGING``), each checked every tick: ``fc_heartbeat_lost`` (a link
+  fault: the flight controller is not heard), ``robot_outside_geofence`` and
+  ``tracking_diverged`` (see :class:`teleopd.safety.RobotWatch`). While one stands a mode is
+  left for ``idle`` within one tick (``ModeChanged`` with the fault as reason), holding the
+  robot's current pose (reached at the speed limit, as on exit), and every gesture is refused
+  (``EngageRefused`` with the fault as reason); once none stands, a gesture must be held afresh.
+  When ``tracking_diverged`` is raised the filter is re-seeded at the robot's pose as on
+  recovery (also in idle): a target the robot has not reached for so long is not one to keep
+  pulling it to. Setpoints go on all the while (the flight controller gets a hold when it is
+  heard again).
 - Stale glove data keeps the mode and blocks switching (the hold restarts).
 
 Every target goes through :class:`teleopd.safety.SafetyFilter`, whose rate limiter carries across
-mode changes, so the first target of every mode is within one tick's motion of the last one. The
-keep-out is centred on the last good hand position, also while the hand is stale (the operator is
-presumably still there). Samples with non-finite values, non-unit quaternions or times after
-``now`` are rejected at the door (``rejected`` counts them by reason; ``bad_pose`` or
-``bad_glove`` is raised for the next tick) and never used; out-of-order samples are dropped.
+mode changes, so the first target of every mode is within one tick's motion of the last one; the
+two re-seeds above are the only jumps. The keep-out is centred on the last good hand position,
+also while the hand is stale (the operator is presumably still there). Samples with non-finite
+values, non-unit quaternions or times after ``now`` are rejected at the door (``rejected`` counts
+them by reason; ``bad_pose`` or ``bad_glove`` is raised for the next tick) and never used;
+out-of-order samples are dropped.
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from protocol.mavlink import FC_HEARTBEAT_LOST
 from teleopd.config import Config, EngageConfig
 from teleopd.geometry import quat_conj, quat_mul, quat_to_euler
 from teleopd.gestures import (
@@ -60,10 +75,13 @@ from teleopd.modes import HAND, SHOULDER, Inputs, Mode, build_modes
 from teleopd.safety import (
     GEOFENCE,
     KEEPOUT,
+    ROBOT_OUTSIDE_GEOFENCE,
     TIME_EPS_S,
+    TRACKING_DIVERGED,
     BodyTrack,
     Failsafe,
     PoseSample,
+    RobotWatch,
     SafetyFilter,
     flexion_problem,
     pose_problem,
@@ -72,15 +90,19 @@ from teleopd.safety import (
 __all__ = [
     "BAD_GLOVE",
     "BAD_POSE",
+    "DISENGAGING",
     "FAULTS",
+    "FC_HEARTBEAT_LOST",
     "GEOFENCE",
     "GLOVE_STALE",
     "HAND_STALE",
     "KEEPOUT",
     "LEVEL_HOVER",
     "NO_ROBOT_POSE",
+    "ROBOT_OUTSIDE_GEOFENCE",
     "ROBOT_STALE",
     "SHOULDER_STALE",
+    "TRACKING_DIVERGED",
     "Core",
     "EngageRefused",
     "Event",
@@ -114,12 +136,16 @@ FAULTS = (
     SHOULDER_STALE,
     GLOVE_STALE,
     LEVEL_HOVER,
+    ROBOT_OUTSIDE_GEOFENCE,
+    TRACKING_DIVERGED,
     BAD_POSE,
     BAD_GLOVE,
     KEEPOUT,
     GEOFENCE,
 )
-"""Every fault name, in the order they are listed in a TickResult."""
+"""Every fault name, in the order they are listed in a TickResult (link faults are not)."""
+DISENGAGING = (FC_HEARTBEAT_LOST, ROBOT_OUTSIDE_GEOFENCE, TRACKING_DIVERGED)
+"""Faults under which no mode may fly (idle, every gesture refused); the first one is the reason."""
 _MODE_OF_GESTURE = {
     "operation": "operation",
     "locking": "locking",
@@ -131,7 +157,8 @@ _MODE_OF_GESTURE = {
 
 @dataclass(frozen=True, slots=True)
 class ModeChanged:
-    """The mode changed; reason is "gesture", "robot_stale" or "robot_recovered"."""
+    """The mode changed; reason: "gesture", "robot_stale", "robot_recovered" or a DISENGAGING
+    fault."""
 
     t: float
     from_mode: str
@@ -141,7 +168,8 @@ class ModeChanged:
 
 @dataclass(frozen=True, slots=True)
 class EngageRefused:
-    """A completed gesture hold did not switch: "not_aligned", "not_engaged" or "<input>_stale"."""
+    """A completed hold did not switch: "not_aligned", "not_engaged", "<input>_stale" or a
+    DISENGAGING fault."""
 
     t: float
     mode: str
@@ -247,7 +275,9 @@ class Core:
         self._align_every_entry = config.modes.engage.align_every_entry
         self._failsafe = Failsafe(safety)
         self._filter = SafetyFilter(safety, config.modes.rate_hz)
+        self._watch = RobotWatch(safety)
         self._mode = IDLE
+        self._blocking: str | None = None
         self._refused: tuple[int, str] | None = None
         self._bad: dict[str, str] = {}
         self._faults: frozenset[str] = frozenset()
@@ -283,8 +313,12 @@ class Core:
             return
         self._tracker.observe(now, flexion)
 
-    def tick(self, now: float) -> TickResult:
-        """Run the mode machine and the current mode, and make its target safe."""
+    def tick(self, now: float, link_faults: Collection[str] = ()) -> TickResult:
+        """Run the mode machine and the current mode, and make its target safe.
+
+        link_faults are the links' faults at now (e.g. fc_heartbeat_lost); the core acts on the
+        DISENGAGING ones and leaves reporting them to the caller.
+        """
         hold = self._tracker.poll(now)
         events: list[Event] = list(hold.events)
         fresh = {name for name, track in self._tracks.items() if track.fresh(now)}
@@ -296,9 +330,10 @@ class Core:
             hand_q = inputs.hand_q if HAND in fresh else None
             self._alignment.update(now, hand_q, robot.q if ROBOT in fresh else None)
             if not self._filter.started:
-                self._modes[IDLE].enter(inputs, now)
-                self._filter.start(robot.p, robot.q, now)
-            self._run_machine(now, hold, fresh, inputs, robot, events)
+                self._hold_here(inputs, now)
+            faults |= self._watch.update(now, robot.p, ROBOT in fresh, self._filter.last[0])
+            standing = faults.union(link_faults)
+            self._run_machine(now, hold, fresh, inputs, robot, standing, events)
             target_p, target_q = self._safe_target(now, fresh, inputs, faults)
         self._report_faults(now, faults, events)
         return TickResult(
@@ -344,18 +379,36 @@ class Core:
         fresh: set[str],
         inputs: Inputs,
         robot: PoseSample,
+        faults: set[str],
         events: list[Event],
     ) -> None:
-        """Failsafe on a stale robot, idle when it is back, else act on a completed hold."""
+        """Failsafe on a stale robot, idle when it is back or a disengaging fault stands (holding
+        the robot's pose), else act on a completed hold."""
+        was_blocked = self._blocking is not None
+        self._blocking = next((fault for fault in DISENGAGING if fault in faults), None)
         if ROBOT not in fresh:
             if self._mode != FAILSAFE:
                 self._failsafe.enter(self._filter.last, robot)
                 self._change(FAILSAFE, now, "robot_stale", events)
         elif self._mode == FAILSAFE:
-            self._enter(IDLE, inputs, now, "robot_recovered", events)
+            self._hold_here(inputs, now)
+            self._change(IDLE, now, "robot_recovered", events)
             self._tracker.reset(now)
+        elif TRACKING_DIVERGED in faults - self._faults:
+            self._hold_here(inputs, now)
+            if self._mode != IDLE:
+                self._change(IDLE, now, TRACKING_DIVERGED, events)
+        elif self._blocking is not None and self._mode != IDLE:
+            self._enter(IDLE, inputs, now, self._blocking, events)
+        elif was_blocked and self._blocking is None:
+            self._tracker.reset(now)  # a hold shown while blocked does not count
         elif hold.complete and hold.gesture is not None:
             self._request(_MODE_OF_GESTURE[hold.gesture], hold.hold_id, fresh, inputs, now, events)
+
+    def _hold_here(self, inputs: Inputs, now: float) -> None:
+        """Idle's hold and the safety filter (re-)seeded at the robot's pose: no motion asked."""
+        self._modes[IDLE].enter(inputs, now)
+        self._filter.start(inputs.robot_p, inputs.robot_q, self._keepout_centre(), now)
 
     def _request(
         self,
@@ -378,6 +431,8 @@ class Core:
 
     def _refusal(self, wanted: str, fresh: set[str], now: float) -> tuple[str | None, str]:
         """Why the wanted mode may not be entered now (None if it may), with details."""
+        if self._blocking is not None:
+            return self._blocking, "no mode is entered while this fault stands"
         if self._mode == IDLE and wanted != "operation":
             return "not_engaged", "engage with the operation gesture first"
         missing = sorted(self._modes[wanted].needs - fresh)
@@ -412,10 +467,14 @@ class Core:
             p, q = self._modes[self._mode].target(inputs, now)
         else:
             p, q = self._filter.last
-        hand = self._tracks[HAND].last
-        limited = self._filter.apply(p, q, None if hand is None else hand.p, now)
+        limited = self._filter.apply(p, q, self._keepout_centre(), now)
         faults.update(limited.flags)
         return limited.p, limited.q
+
+    def _keepout_centre(self) -> Array | None:
+        """The last good hand position (also while stale), or None before the first."""
+        hand = self._tracks[HAND].last
+        return None if hand is None else hand.p
 
     def _report_faults(self, now: float, faults: set[str], events: list[Event]) -> None:
         """Events for faults raised and cleared since the last tick."""

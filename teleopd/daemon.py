@@ -2,8 +2,10 @@
 
 Inputs take latest-value semantics: each datagram updates the pilot at once and nothing queues.
 The mode tick (``modes.rate_hz``) and the control tick (``mpc.rate_hz``) run on absolute
-deadlines (``links.ticker``). Every control tick that has a setpoint sends one MAVLink message
-set; telemetry goes out at ``telemetry.rate_hz``; HEARTBEAT at ``mavlink.heartbeat_interval_s``.
+deadlines (``links.ticker``); when Motive's frame rate is a multiple of the control rate the
+control tick phase-locks to the robot's frames and runs as each is read (``teleopd.phase_lock``).
+Every control tick that has a setpoint sends one MAVLink message set; telemetry goes out at
+``telemetry.rate_hz``; HEARTBEAT at ``mavlink.heartbeat_interval_s``.
 Under systemd (``NOTIFY_SOCKET``) it reports READY once the links are open, STATUS on mode
 changes, and WATCHDOG from the control tick, so a stalled control loop gets the service
 restarted. SIGTERM/SIGINT: one hold setpoint as the last output, links closed, exit 0.
@@ -15,6 +17,7 @@ flight log (``teleopd.recording``); on the loop that costs one encode and a buff
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import resource
@@ -37,6 +40,7 @@ from teleopd.links.systemd import SystemdNotifier, watchdog_interval_s
 from teleopd.links.telemetry import TelemetrySender, open_telemetry
 from teleopd.links.ticker import Ticker
 from teleopd.mocap import MocapEvent, MocapFrame
+from teleopd.phase_lock import PhaseLock
 from teleopd.pilot import ActuatorSetpoint, Pilot, Setpoint
 from teleopd.recording import FlightRecorder, RecordJournal, event_record
 
@@ -76,8 +80,10 @@ class DaemonStats:
     """What the loop measured, in seconds: tick jitter, load, and two latencies.
 
     latency: from the newest robot frame's arrival to the setpoint that used it leaving (it
-    includes the wait for the next control tick, up to one mocap period); compute: from the
-    control tick's wake-up to its setpoint leaving (estimator, MPC, encode, send).
+    includes any wait for the control tick: none when phase-locked, up to one mocap period when
+    not); compute: from the control tick's start to its setpoint leaving (estimator, MPC,
+    encode, send); jitter: how far each control tick started from when it was scheduled (its
+    deadline, or phase-locked its frame's expected arrival).
     """
 
     latency: _Samples = field(default_factory=_Samples)
@@ -144,6 +150,14 @@ class Daemon:
         self._telemetry: TelemetrySender | None = None
         self._tickers: list[Ticker] = []
         self._mocap_arrival: float | None = None
+        mpc = config.mpc
+        self.phase_lock = (
+            PhaseLock(1.0 / mpc.rate_hz, mpc.phase_lock_timeout_s, mpc.phase_lock_max_step_s)
+            if mpc.phase_lock
+            else None
+        )
+        self._locked_period_s: float | None = None
+        self._lock_reported = False
         self._last_mode = "idle"
         self._link_faults: frozenset[str] = frozenset()
         self._watchdog_s = watchdog_interval_s()
@@ -167,6 +181,11 @@ class Daemon:
                 config.mavlink.heartbeat_interval_s, self._heartbeat_tick, now + 0.3 * control_s
             ),
         ]
+        # Everything built so far (modules, the MPC, the links) lives as long as the daemon: a
+        # full collection scanned those 64k objects in 18 ms, almost two control ticks, each
+        # time the collector ran it mid-flight. Frozen, they are never scanned again.
+        gc.collect()
+        gc.freeze()
         self.stats.rss_start_mb = rss_mb()
         log.info(
             "running: mocap %s from %s, glove on :%d, mavlink %s (profile %s), control %.0f Hz",
@@ -187,11 +206,23 @@ class Daemon:
             if isinstance(event, MocapFrame):
                 self.pilot.on_mocap(now, event.bodies)
                 if "robot" in event.bodies:
-                    self._mocap_arrival = now
+                    self._on_robot_frame(now)
             else:
                 log.info("mocap: %s", event)
                 if self.recorder is not None:
                     self.recorder.add(event_record(now, "mocap", str(event)))
+
+    def _on_robot_frame(self, now: float) -> None:
+        """A robot pose arrived at now: phase-locked, the frame a control tick waits for runs
+        that tick at once (teleopd.phase_lock)."""
+        self._mocap_arrival = now
+        lock = self.phase_lock
+        if lock is None or not self._tickers:
+            return
+        lock.on_frame(now)
+        control = self._tickers[0]
+        if lock.fires(now, control.next_deadline):
+            control.fire_early()
 
     def _on_glove(self, flexion: Flexion, now: float) -> None:
         """Latest flexion to the pilot."""
@@ -218,7 +249,8 @@ class Daemon:
     def _control_tick(self, now: float, deadline: float, missed: int) -> None:
         """One setpoint out; stats; the systemd watchdog."""
         self.stats.control_ticks += 1
-        self.stats.jitter.add(now - deadline)
+        scheduled = deadline if self.phase_lock is None else self.phase_lock.scheduled(deadline)
+        self.stats.jitter.add(abs(now - scheduled))
         self._update_link_faults(now)
         setpoint = self.pilot.control_tick(now)
         if setpoint is not None and self._send(setpoint):
@@ -231,6 +263,28 @@ class Daemon:
         if self._watchdog_s is not None and now >= self._watchdog_at:
             self._watchdog_at = now + self._watchdog_s
             self.notifier.notify(WATCHDOG=1)
+        if self.phase_lock is not None:
+            self._follow_mocap_phase(self.phase_lock, deadline)
+
+    def _follow_mocap_phase(self, lock: PhaseLock, deadline: float) -> None:
+        """Shift every ticker by the phase lock's step (the others keep their place between
+        control ticks), and log the lock's state whenever it changes."""
+        step = lock.shift(deadline)
+        for ticker in self._tickers:
+            ticker.shift(step)
+        rate = lock.mocap_rate_hz
+        if rate is None or (self._lock_reported and lock.frame_period_s == self._locked_period_s):
+            return
+        self._lock_reported = True
+        self._locked_period_s = lock.frame_period_s
+        if lock.frame_period_s is None:
+            log.info(
+                "control tick free-running: mocap at %.1f Hz is not a multiple of %.0f Hz",
+                rate,
+                self.config.mpc.rate_hz,
+            )
+        else:
+            log.info("control tick phase-locked to mocap frames at %.1f Hz", rate)
 
     def _update_link_faults(self, now: float) -> None:
         """Link health for telemetry: flight-controller heartbeat and the mocap session."""

@@ -14,22 +14,34 @@ Every sample is used at its own sample time; a mocap sample older than the newes
 compared with the attitude rolled back to its time. Samples as old as or older than the newest of
 their stream, non-finite, or not unit quaternions are counted and ignored. An innovation larger
 than ``gate_sigma`` standard deviations plus what the maximum acceleration could add over the
-sample interval is an outlier and ignored. After ``outliers_before_reacquire`` in a row the data
-is believed again (it really moved, e.g. a re-registered rigid body): the estimate slews onto it
-at ``reacquire_speed_m_s`` / ``reacquire_rate_rad_s`` with the rates left alone, until it is
-within one standard deviation; the IMU rate is fused again as usual.
+sample interval is an outlier and ignored. After ``outliers_before_reacquire`` in a row the next
+mocap measurement is believed (the data really moved, e.g. a re-registered rigid body): its jump
+becomes an offset that the estimate slews out at ``reacquire_speed_m_s`` / ``reacquire_rate_rad_s``
+while the data net of the offset is gated and fused as usual, so the rates keep following the data
+and the slew adds none; an IMU rate is fused until within one standard deviation.
+
+No data can lock a filter out. A believed jump is on probation until ``outliers_before_reacquire``
+measurements agree with it: an outlier meanwhile means the jump did not explain the data (the rates
+are wrong), and restarts the filter on that measurement (at rest, with the start variances,
+counted in ``EstimatorStats.restarts``), as does an outlier when none agreed for
+``max_extrapolation_s``. A restarted filter is on probation too, with its rate corrections
+unbounded (its rates are unknown). The estimate is invalid from the ``outliers_before_reacquire``-th
+outlier in a row until a measurement agrees, while a filter restarts, and when the newest mocap
+sample it agrees with is older than ``max_extrapolation_s``: never knowingly valid and wrong.
 
 Bound on data steps: the acceleration states are clipped to the robot's physical maximum, and a
 correction moves a rate by at most that maximum times its stream's sample interval Δt. So,
 whatever the data, v changes by at most ``2 max_accel_m_s2 Δt`` from one mocap update to the next
 (propagation plus correction), and ω by at most ``max_angular_accel_rad_s2 Δt`` per update of
-either stream plus the same over Δt of propagation. Sans-I/O: methods take times, never a clock.
+either stream plus the same over Δt of propagation, except while restarting (invalid).
+Sans-I/O: methods take times, never a clock.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -38,6 +50,7 @@ from teleopd.config import EstimationConfig
 from teleopd.geometry import (
     IDENTITY_Q,
     is_unit_quat,
+    norm,
     quat_conj,
     quat_exp,
     quat_log,
@@ -46,6 +59,7 @@ from teleopd.geometry import (
 )
 
 Array = NDArray[np.float64]
+Outcome = Literal["fused", "outlier", "reacquired", "restarted"]  # what an update did
 _VALUE, _RATE, _RATE2 = 0, 1, 2
 # Process noise of a white rate'' of density psd over dt: psd * dt**_Q_POWERS / _Q_DIVISORS.
 _Q_POWERS = np.array([[5, 4, 3], [4, 3, 2], [3, 2, 1]])
@@ -61,8 +75,8 @@ class State:
     v: Array
     q: Array
     omega: Array
-    valid: bool  # started, and the newest mocap sample is within max_extrapolation_s
-    age_s: float  # now minus the newest mocap sample time (inf before the first sample)
+    valid: bool  # started, age_s <= max_extrapolation_s, no run of outliers, no probation
+    age_s: float  # now minus the newest mocap sample the estimate agrees with (inf before any)
 
 
 @dataclass
@@ -75,33 +89,51 @@ class EstimatorStats:
     duplicates: int = 0  # as old as the newest sample of their stream: ignored
     invalid: int = 0  # non-finite time or value, wrong shape, not a unit quaternion: ignored
     outliers: int = 0  # measurements beyond the innovation gate: ignored
+    reacquired: int = 0  # measurements believed after outliers in a row: the jump is slewed out
+    restarts: int = 0  # filters restarted on a measurement they could not explain otherwise
 
 
 class _KinematicFilter:
     """Kalman filter on [value, rate, rate'] of three axes with one shared covariance, gated."""
 
     def __init__(
-        self, psd: float, max_rate_change: float, slew: float, gate_sigma: float, reacquire: int
+        self,
+        psd: float,
+        max_rate_change: float,
+        slew: float,
+        gate_sigma: float,
+        reacquire: int,
+        start_std: tuple[float, float],
+        restart_after_s: float,
     ) -> None:
         """A filter driven by white rate'' of density psd, with |rate'| <= max_rate_change."""
         self.x = np.zeros((3, 3))  # rows: value, rate, rate'; one column per axis
         self.cov = np.zeros((3, 3))
+        self.offset = np.zeros(3)  # measured minus fused value: a believed jump being slewed out
+        self.since_agreed_s = 0.0  # from the newest value measurement that agreed to the newest
         self._max_rate_change = max_rate_change
         self._slew = slew
         self._gate_sigma = gate_sigma
         self._reacquire = reacquire
-        self._rejected = [0, 0]  # outliers in a row, per measured row (value, rate)
+        self._restart_after_s = restart_after_s
+        self._start_cov = np.diag([start_std[0] ** 2, start_std[1] ** 2, max_rate_change**2])
+        self._outliers = 0  # value outliers in a row (a believed one included)
+        self._probation = 0  # value measurements still to agree after a believed jump or restart
+        self._rate_outliers = 0  # rate outliers in a row
+        self._innovation = np.empty(3)
         self._gain = np.empty(3)
         self._transition = np.eye(3)
         self._noise = np.empty((3, 3))
         self._q_factors = psd / _Q_DIVISORS
 
-    def start(self, value: Array, value_var: float, rate_var: float) -> None:
-        """Begin at value, at rest, with the given variances (rate' anywhere within its bound)."""
+    def start(self, value: Array) -> None:
+        """Begin at value, at rest, with the start variances (rate' anywhere within its bound)."""
         self.x[:] = 0.0
         self.x[_VALUE] = value
-        self.cov[:] = np.diag([value_var, rate_var, self._max_rate_change**2])
-        self._rejected = [0, 0]
+        self.cov[:] = self._start_cov
+        self.offset[:] = 0.0
+        self.since_agreed_s = 0.0
+        self._outliers = self._probation = self._rate_outliers = 0
 
     def propagate(self, dt: float) -> None:
         """Advance dt seconds with constant rate'; the covariance grows with the process noise."""
@@ -117,37 +149,76 @@ class _KinematicFilter:
         rate = self.x[_RATE] + dt * self.x[_RATE2]
         return self.x[_VALUE] + dt * self.x[_RATE] + (0.5 * dt * dt) * self.x[_RATE2], rate
 
-    def update(self, row: int, innovation: Array, variance: float, interval: float) -> bool:
-        """Fuse a measurement of one row (value or rate) after interval s; False if an outlier.
+    def update_value(self, innovation: Array, variance: float, interval: float) -> Outcome:
+        """Gate and fuse a value measurement taken interval s after the previous one.
 
-        The gate is statistical plus physical: what rate' up to its bound could add over the
-        interval. Past ``reacquire`` outliers in a row the data is believed again: a value is
-        slewed onto it (rates untouched) until within one standard deviation; a rate is fused.
+        It is compared net of the offset, which is slewed out meanwhile. Past ``reacquire``
+        outliers in a row the next is believed: its jump becomes the offset (rates untouched),
+        on probation until ``reacquire`` measurements agree. An outlier on probation, or when
+        none agreed for ``restart_after_s``, restarts the filter on it (on probation as well).
         """
-        s = self.cov[row, row] + variance
-        size = float(np.linalg.norm(innovation))
-        physical = self._max_rate_change * (interval**2 if row == _VALUE else 2.0 * interval)
-        sigmas = self._gate_sigma if self._rejected[row] <= self._reacquire else 1.0
-        if size > sigmas * math.sqrt(s) + physical:
-            self._rejected[row] += 1
-            if self._rejected[row] <= self._reacquire:
-                return False
-            if row == _VALUE:
-                self.x[_VALUE] += min(1.0, self._slew * interval / size) * innovation
-                return True
+        self.since_agreed_s += interval
+        innovation = np.subtract(innovation, self.offset, out=self._innovation)
+        offset = norm(self.offset)
+        if offset > 0.0:
+            step = min(1.0, self._slew * interval / offset) * self.offset
+            self.x[_VALUE] += step
+            self.offset -= step
+        s = self.cov[_VALUE, _VALUE] + variance
+        size = norm(innovation)
+        if size <= self._gate_sigma * math.sqrt(s) + self._max_rate_change * interval**2:
+            self._fuse(_VALUE, innovation, size, s, interval)
+            self._outliers = 0
+            self._probation = max(0, self._probation - 1)
+            self.since_agreed_s = 0.0
+            return "fused"
+        if self._probation or self.since_agreed_s > self._restart_after_s:
+            self.start(self.x[_VALUE] + self.offset + innovation)
+            self._probation = self._reacquire
+            return "restarted"
+        self._outliers += 1
+        if self._outliers <= self._reacquire:
+            return "outlier"
+        self.offset += innovation
+        self._probation = self._reacquire
+        return "reacquired"
+
+    def update_rate(self, innovation: Array, variance: float, interval: float) -> bool:
+        """Gate and fuse a rate measurement taken interval s after the last; False if an outlier.
+
+        Past ``reacquire`` outliers in a row the data is believed again: fused (within the rate
+        bound unless on probation) until within one standard deviation.
+        """
+        s = self.cov[_RATE, _RATE] + variance
+        size = norm(innovation)
+        sigmas = 1.0 if self._rate_outliers > self._reacquire else self._gate_sigma
+        if size <= sigmas * math.sqrt(s) + 2.0 * self._max_rate_change * interval:
+            self._rate_outliers = 0
         else:
-            self._rejected[row] = 0
+            self._rate_outliers += 1
+            if self._rate_outliers <= self._reacquire:
+                return False
+        self._fuse(_RATE, innovation, size, s, interval)
+        return True
+
+    @property
+    def disagreeing(self) -> bool:
+        """From the ``reacquire``-th value outlier in a row until one agrees, and on probation."""
+        return self._outliers >= self._reacquire or self._probation > 0
+
+    def _fuse(self, row: int, innovation: Array, size: float, s: float, interval: float) -> None:
+        """Kalman update of one row, scaled down to move the rate by at most its bound over the
+        interval (unbounded on probation: the rates are in doubt then, and the estimate invalid)."""
         np.divide(self.cov[:, row], s, out=self._gain)
         rate_step = self._gain[_RATE] * size
         limit = self._max_rate_change * interval
-        scale = limit / rate_step if rate_step > limit else 1.0
-        self.x += np.outer(self._gain, scale * innovation)
-        rate2 = float(np.linalg.norm(self.x[_RATE2]))
+        scale = limit / rate_step if rate_step > limit and not self._probation else 1.0
+        self.x += self._gain[:, None] * (scale * innovation)  # np.outer's product, in place
+        rate2 = norm(self.x[_RATE2])
         if rate2 > self._max_rate_change:
             self.x[_RATE2] *= self._max_rate_change / rate2
-        self.cov -= np.outer(self._gain, self.cov[row])
+        self.cov -= self._gain[:, None] * self.cov[row]
         self.cov[:] = 0.5 * (self.cov + self.cov.T)
-        return True
 
 
 class Estimator:
@@ -163,6 +234,8 @@ class Estimator:
             c.reacquire_speed_m_s,
             c.gate_sigma,
             c.outliers_before_reacquire,
+            (c.mocap_position_std_m, c.initial_speed_std_m_s),
+            c.max_extrapolation_s,
         )
         self._attitude = _KinematicFilter(
             c.angular_jerk_psd_rad2_s5,
@@ -170,6 +243,8 @@ class Estimator:
             c.reacquire_rate_rad_s,
             c.gate_sigma,
             c.outliers_before_reacquire,
+            (c.mocap_attitude_std_rad, c.initial_rate_std_rad_s),
+            c.max_extrapolation_s,
         )
         self._q = IDENTITY_Q.copy()  # attitude reference at _t_attitude
         self._t_mocap = -math.inf  # newest mocap sample used (the position filter's time)
@@ -216,10 +291,8 @@ class Estimator:
         self.stats.mocap_used += 1
         c = self.config
         if not self._started:
-            self._position.start(p, c.mocap_position_std_m**2, c.initial_speed_std_m_s**2)
-            self._attitude.start(
-                np.zeros(3), c.mocap_attitude_std_rad**2, c.initial_rate_std_rad_s**2
-            )
+            self._position.start(p)
+            self._attitude.start(np.zeros(3))
             self._q = quat_normalize(q)
             self._t_mocap = self._t_imu = self._t_attitude = t_sample
             self._started = True
@@ -227,16 +300,22 @@ class Estimator:
         interval = t_sample - self._t_mocap
         self._t_mocap = t_sample
         self._position.propagate(interval)
-        p_used = self._position.update(
-            _VALUE, p - self._position.x[_VALUE], c.mocap_position_std_m**2, interval
-        )
+        outcomes = [
+            self._position.update_value(
+                p - self._position.x[_VALUE], c.mocap_position_std_m**2, interval
+            )
+        ]
         self._propagate_attitude(t_sample)
         back = quat_exp((t_sample - self._t_attitude) * self._attitude.x[_RATE])
         innovation = quat_log(quat_mul(quat_conj(quat_mul(self._q, back)), q))
-        q_used = self._attitude.update(_VALUE, innovation, c.mocap_attitude_std_rad**2, interval)
+        outcomes.append(
+            self._attitude.update_value(innovation, c.mocap_attitude_std_rad**2, interval)
+        )
         self._fold_attitude()
-        self.stats.outliers += (not p_used) + (not q_used)
-        return p_used and q_used
+        self.stats.outliers += outcomes.count("outlier")
+        self.stats.reacquired += outcomes.count("reacquired")
+        self.stats.restarts += outcomes.count("restarted")
+        return "outlier" not in outcomes
 
     def on_imu(self, t_sample: float, q: Array | None, omega: Array) -> bool:
         """Fuse the flight controller's body rates (FLU, rad/s) at t_sample; False if not used.
@@ -259,8 +338,8 @@ class Estimator:
         interval = t_sample - self._t_imu
         self._t_imu = t_sample
         self._propagate_attitude(t_sample)
-        used = self._attitude.update(
-            _RATE, omega - self._attitude.x[_RATE], self.config.imu_rate_std_rad_s**2, interval
+        used = self._attitude.update_rate(
+            omega - self._attitude.x[_RATE], self.config.imu_rate_std_rad_s**2, interval
         )
         self.stats.outliers += not used
         return used
@@ -275,4 +354,6 @@ class Estimator:
         p, v = self._position.extrapolate(min(max(age, 0.0), horizon))
         rotation, omega = self._attitude.extrapolate(min(max(now - self._t_attitude, 0.0), horizon))
         q = quat_normalize(quat_mul(self._q, quat_exp(rotation)))
-        return State(now, p, v, q, omega, age <= horizon, age)
+        agreed = age + max(self._position.since_agreed_s, self._attitude.since_agreed_s)
+        disagreeing = self._position.disagreeing or self._attitude.disagreeing
+        return State(now, p, v, q, omega, agreed <= horizon and not disagreeing, agreed)

@@ -25,10 +25,20 @@ _FRD_FROM_FLU_Q: Array = np.array([0.0, 1.0, 0.0, 0.0])
 _FLU_FRD_RATES: Array = np.array([1.0, -1.0, -1.0])
 
 
+def norm(v: Array) -> float:
+    """Euclidean length of a small vector (a third of np.linalg.norm's time on 3 or 4 floats)."""
+    return math.sqrt(float(v @ v))
+
+
+def _floats(v: ArrayLike) -> list[float]:
+    """The components as Python floats: unpacking those is 3x faster than unpacking numpy's."""
+    return np.asarray(v, dtype=float).tolist()
+
+
 def quat_mul(a: ArrayLike, b: ArrayLike) -> Array:
     """Hamilton product a ∘ b (apply b, then a)."""
-    aw, ax, ay, az = np.asarray(a, dtype=float)
-    bw, bx, by, bz = np.asarray(b, dtype=float)
+    aw, ax, ay, az = _floats(a)
+    bw, bx, by, bz = _floats(b)
     return np.array(
         [
             aw * bw - ax * bx - ay * by - az * bz,
@@ -41,14 +51,14 @@ def quat_mul(a: ArrayLike, b: ArrayLike) -> Array:
 
 def quat_conj(q: ArrayLike) -> Array:
     """Conjugate (the inverse of a unit quaternion)."""
-    w, x, y, z = np.asarray(q, dtype=float)
+    w, x, y, z = _floats(q)
     return np.array([w, -x, -y, -z])
 
 
 def quat_normalize(q: ArrayLike) -> Array:
     """Unit quaternion with non-negative w; raises ValueError for a zero or non-finite input."""
     q = np.asarray(q, dtype=float)
-    n = float(np.linalg.norm(q))
+    n = norm(q)
     if not math.isfinite(n) or n < 1e-9:
         raise ValueError(f"cannot normalise quaternion {q.tolist()}")
     q = q / n
@@ -58,12 +68,15 @@ def quat_normalize(q: ArrayLike) -> Array:
 def is_unit_quat(q: ArrayLike, tol: float = 1e-3) -> bool:
     """True if q is finite and its norm is 1 within tol."""
     q = np.asarray(q, dtype=float)
-    return bool(q.shape == (4,) and np.all(np.isfinite(q)) and abs(np.linalg.norm(q) - 1.0) < tol)
+    if q.shape != (4,):
+        return False
+    n = norm(q)  # NaN or inf if any component is
+    return math.isfinite(n) and abs(n - 1.0) < tol
 
 
 def quat_to_matrix(q: ArrayLike) -> Array:
     """Rotation matrix R (body -> world) of a unit quaternion."""
-    w, x, y, z = np.asarray(q, dtype=float)
+    w, x, y, z = _floats(q)
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
@@ -113,7 +126,7 @@ def quat_from_axis_angle(axis: ArrayLike, angle_rad: float) -> Array:
 
 def quat_exp(rotation: Array) -> Array:
     """Unit quaternion of a rotation vector (axis × angle, rad)."""
-    angle = float(np.linalg.norm(rotation))
+    angle = norm(rotation)
     half = 0.5 * angle
     scale = 0.5 if angle < 1e-12 else math.sin(half) / angle
     return np.concatenate(([math.cos(half)], scale * rotation))
@@ -122,7 +135,7 @@ def quat_exp(rotation: Array) -> Array:
 def quat_log(q: Array) -> Array:
     """Rotation vector (axis × angle in [0, π], rad) of a unit quaternion, the short way round."""
     w, v = (q[0], q[1:]) if q[0] >= 0.0 else (-q[0], -q[1:])
-    sin_half = float(np.linalg.norm(v))
+    sin_half = norm(v)
     if sin_half < 1e-12:
         return 2.0 * v
     return (2.0 * math.atan2(sin_half, w) / sin_half) * v

@@ -11,8 +11,9 @@ Per control tick:
 - a valid state estimate (mocap within ``estimation.max_extrapolation_s``): the MPC tracks the
   core's target (profile ``actuator``), or the target is sent as a pose (profile ``pose``);
 - no valid estimate but a fresh flight-controller attitude (mocap lost): the fallback PD holds
-  the attitude level from the IMU alone at hover thrust (fault ``blind_level_hover``), since
-  without a position every position command would be a guess;
+  the attitude level from the IMU alone at hover thrust (fault ``blind_level_hover``; its total
+  thrust kept within 0.5 to 1.5 times the weight whatever the rates), since without a position
+  every position command would be a guess;
 - neither: no setpoint (fault ``no_state``), which leaves the flight controller to its own
   failsafe rather than sending a command built on nothing.
 """
@@ -158,14 +159,15 @@ class Pilot:
         self.estimator.on_imu(sample.t, sample.q, sample.omega)
 
     def set_link_faults(self, now: float, faults: Iterable[str]) -> None:
-        """Faults the links found at now (e.g. fc_heartbeat_lost), reported with the core's."""
+        """Faults the links found at now (e.g. fc_heartbeat_lost): reported with the core's, and
+        handed to every mode tick (the core leaves every mode while fc_heartbeat_lost stands)."""
         self._link_faults = tuple(sorted(faults))
         if self.journal is not None:
             self.journal.link_faults(now, self._link_faults)
 
     def mode_tick(self, now: float) -> TickResult:
         """Run the mode machine once (at modes.rate_hz)."""
-        self.last_tick = self.core.tick(now)
+        self.last_tick = self.core.tick(now, self._link_faults)
         if self.journal is not None:
             self.journal.tick(self.last_tick)
         return self.last_tick

@@ -1,23 +1,32 @@
 """Safety applied to every target in every mode: the input door, staleness, keep-out, geofence,
-the rate limit and the failsafe ladder.
+the rate limit, the failsafe ladder and the watch on the measured robot.
 
 Guarantees of :class:`SafetyFilter` (each one a property test), for any inputs whatsoever:
 
 1. every target is finite and inside the geofence box;
 2. consecutive targets differ by at most ``max_speed_m_s * dt`` in position and
    ``max_angular_speed_rad_s * dt`` in attitude, with dt the time since the previous tick capped at
-   one period of ``modes.rate_hz``: no input can make the target jump, including mode changes,
-   failsafe and its recovery (the limiter's memory carries across all of them);
+   one period of ``modes.rate_hz``: no input can make the target jump, including mode changes and
+   failsafe (the limiter's memory carries across them). The one exception is a re-seed
+   (:meth:`SafetyFilter.start`), which the core does only at the robot's measured pose: when it
+   is found again after a failsafe and when tracking diverged. The target then jumps to where the
+   robot *is*, which asks for no motion, where carrying the old target over would pull the robot
+   back to where it was lost or keep it chasing a target it cannot reach;
 3. the target never *enters* the operator keep-out (a vertical cylinder of radius
    ``keepout_radius_m`` around the hand): a step that would cross it slides along its rim instead.
    Only the hand can bring the disc onto the target (the operator walks or reaches faster than
    the target may move, or corners it against the geofence); the target then backs away radially
    at the speed limit, never getting closer to the hand, and the ``keepout`` fault is raised until
    it is out. The rate limit wins over the keep-out because a target that jumps makes the
-   controller jerk the robot, while the robot's own speed is limited anyway.
+   controller jerk the robot, while the robot's own speed is limited anyway. A re-seed puts the
+   target at the point of the box outside the disc nearest the robot, so a robot found inside
+   the keep-out or outside the geofence gets a target out of the one and inside the other.
 
 Order of application: mode target → keep-out → geofence (together: the nearest point of the box
 outside the disc) → rate limit → the limited step is checked against the disc again.
+
+:class:`RobotWatch` holds the measured robot against the geofence and against its target; its
+faults (``robot_outside_geofence``, ``tracking_diverged``) make the core leave every mode.
 """
 
 from __future__ import annotations
@@ -36,6 +45,8 @@ Array = NDArray[np.float64]
 Pose = tuple[Array, Array]
 GEOFENCE = "geofence"
 KEEPOUT = "keepout"
+ROBOT_OUTSIDE_GEOFENCE = "robot_outside_geofence"
+TRACKING_DIVERGED = "tracking_diverged"
 KEEPOUT_EPS_M = 1e-9
 """Points this close to the keep-out rim count as outside (the rim itself is allowed)."""
 TIME_EPS_S = 1e-9
@@ -201,9 +212,14 @@ class SafetyFilter:
             raise RuntimeError("SafetyFilter has no target before start")
         return self._p.copy(), self._q.copy()
 
-    def start(self, p: Array, q: Array, now: float) -> None:
-        """Seed the limiter at time now with the robot's first pose, clamped into the geofence."""
-        self._p = np.clip(np.asarray(p, dtype=float), self._lo, self._hi)
+    def start(self, p: Array, q: Array, hand_p: Array | None, now: float) -> None:
+        """(Re-)seed the limiter at time now at a robot pose, moved to the nearest safe point.
+
+        The safe point is the nearest point of the geofence box outside the keep-out around
+        hand_p (None: no keep-out), so the seed keeps guarantees 1 and 3; it is not rate-limited.
+        """
+        robot_p = np.asarray(p, dtype=float)
+        self._p = self._safe_point(robot_p, self._disc(hand_p), robot_p, set())
         self._q = quat_normalize(q)
         self._t = now
 
@@ -214,12 +230,18 @@ class SafetyFilter:
         dt = min(max(now - self._t, 0.0), self._period_s)
         self._t = now
         flags: set[str] = set()
-        hand = None if hand_p is None or self._radius <= 0.0 else np.array(hand_p[:2], dtype=float)
+        hand = self._disc(hand_p)
         goal = self._safe_point(np.asarray(p, dtype=float), hand, self._p, flags)
         step = self._step(self._p, goal, hand, self._speed * dt, flags)
         self._p = np.clip(step, self._lo, self._hi)
         self._q = turn_toward(self._q, quat_normalize(q), self._turn * dt)
         return Limited(self._p.copy(), self._q.copy(), frozenset(flags))
+
+    def _disc(self, hand_p: Array | None) -> Array | None:
+        """The keep-out disc's centre (the hand's x-y), or None if there is no keep-out."""
+        if hand_p is None or self._radius <= 0.0:
+            return None
+        return np.array(hand_p[:2], dtype=float)
 
     def _safe_point(self, p: Array, hand: Array | None, prev: Array, flags: set[str]) -> Array:
         """The point of the geofence box outside the keep-out that is nearest p (z just clamped).
@@ -331,3 +353,39 @@ class SafetyFilter:
             if n > _TINY:
                 return v / n
         return _X2.copy()
+
+
+class RobotWatch:
+    """The measured robot against the geofence and against its target.
+
+    ``robot_outside_geofence`` stands while the last measured position is more than
+    ``geofence_margin_m`` outside the box (the target never is: the robot has left it).
+    ``tracking_diverged`` is raised once the measured position has stayed farther than
+    ``tracking_error_max_m`` from the target for ``tracking_error_for_s`` (a control failure, an
+    estimate gone wrong, the robot held or pushed), and cleared once it has stayed within that
+    distance for as long. A tick without a fresh robot pose stops the clock; the fault stays.
+    """
+
+    def __init__(self, safety: SafetyConfig) -> None:
+        """Keep the box, its margin and the tracking limits; not diverged."""
+        self._lo = np.array(safety.geofence_min_m, dtype=float)
+        self._hi = np.array(safety.geofence_max_m, dtype=float)
+        self._margin = safety.geofence_margin_m
+        self._max_error = safety.tracking_error_max_m
+        self._for_s = safety.tracking_error_for_s
+        self._diverged = False
+        self._since: float | None = None  # when the error last crossed the limit, if it stayed
+
+    def update(self, now: float, robot_p: Array, fresh: bool, target_p: Array) -> set[str]:
+        """This tick's faults from the last good robot position (fresh: measured just now)."""
+        if not fresh or (_dist(robot_p, target_p) > self._max_error) == self._diverged:
+            self._since = None
+        elif self._since is None:
+            self._since = now
+        elif now - self._since >= self._for_s - TIME_EPS_S:
+            self._diverged = not self._diverged
+            self._since = None
+        faults = {TRACKING_DIVERGED} if self._diverged else set()
+        if _dist(robot_p, np.clip(robot_p, self._lo, self._hi)) > self._margin:
+            faults.add(ROBOT_OUTSIDE_GEOFENCE)
+        return faults

@@ -2,7 +2,8 @@
 
 Ticks at 50 Hz (t = k / 50); every tick first gets that tick's samples. Defaults: hold_s 3.0,
 glove timeout 0.5 s; hand and shoulder timeout 0.2 s, robot 0.1 s, level hover after 0.5 s;
-target limits 0.02 m and 0.03 rad per tick; keep-out 1.5 m.
+target limits 0.02 m and 0.03 rad per tick; keep-out 1.5 m; robot_outside_geofence beyond
+0.3 m outside the box; tracking_diverged after 1 s more than 1 m off the target.
 """
 
 from __future__ import annotations
@@ -19,12 +20,18 @@ from teleopd.config import Config, EngageConfig, ModesConfig
 from teleopd.core import (
     BAD_GLOVE,
     BAD_POSE,
+    DISENGAGING,
+    FC_HEARTBEAT_LOST,
+    GEOFENCE,
     GLOVE_STALE,
     HAND_STALE,
+    KEEPOUT,
     LEVEL_HOVER,
     NO_ROBOT_POSE,
+    ROBOT_OUTSIDE_GEOFENCE,
     ROBOT_STALE,
     SHOULDER_STALE,
+    TRACKING_DIVERGED,
     Core,
     EngageRefused,
     FaultCleared,
@@ -79,6 +86,7 @@ class Rig:
     gesture: str | None = None
     send: set[str] = field(default_factory=lambda: {"robot", "hand", "shoulder", "glove"})
     untracked: set[str] = field(default_factory=set)
+    link_faults: tuple[str, ...] = ()
     k: int = 0
     results: list[TickResult] = field(default_factory=list)
 
@@ -116,7 +124,7 @@ class Rig:
         self.core.on_mocap(t, bodies)  # type: ignore[arg-type]
         if "glove" in self.send:
             self.core.on_glove(t, flex(self.gesture))
-        result = self.core.tick(t)
+        result = self.core.tick(t, self.link_faults)
         self.results.append(result)
         self.k += 1
         return result
@@ -404,9 +412,37 @@ def test_stale_robot_failsafe_ladder_and_recovery() -> None:
     assert back.mode == "idle" and ROBOT_STALE not in back.faults
     assert rig.changes()[-1] == (round(back.t, 9), "failsafe", "idle", "robot_recovered")
     assert any(isinstance(e, FaultCleared) and e.fault == LEVEL_HOVER for e in back.events)
-    settled = rig.run(2.0)
-    np.testing.assert_allclose(settled.target_p, [0.3, 0.2, 1.0], atol=1e-12)
-    assert quat_error_angle(settled.target_q, yaw(20.0)) < 1e-9
+    for result in (back, rig.run(2.0)):  # where the robot is, at once and from then on
+        np.testing.assert_array_equal(result.target_p, [0.3, 0.2, 1.0])
+        assert quat_error_angle(result.target_q, yaw(20.0)) < 1e-9
+
+
+@pytest.mark.parametrize(
+    ("found", "target", "faults"),
+    [
+        ((5.0, 0.5, 1.0), (3.5, 0.5, 1.0), (ROBOT_OUTSIDE_GEOFENCE, GEOFENCE)),
+        ((0.3, 0.2, 2.2), (0.3, 0.2, 2.0), (GEOFENCE,)),  # 0.2 m out: within the margin
+        ((-1.2, 0.0, 1.0), (-0.5, 0.0, 1.0), (KEEPOUT,)),  # 0.8 m from the hand: to the rim
+        ((-2.0, 0.0, 3.0), (-0.5, 0.0, 2.0), (ROBOT_OUTSIDE_GEOFENCE, KEEPOUT, GEOFENCE)),
+    ],
+    ids=["outside_x", "above_within_margin", "in_keepout", "above_the_hand"],
+)
+def test_robot_found_outside_the_geofence_or_in_the_keepout(
+    found: tuple[float, ...], target: tuple[float, ...], faults: tuple[str, ...]
+) -> None:
+    """Found again outside the box or inside the keep-out (hand at (-2, 0, 1.3)): the target is
+    the nearest point of the box outside the disc at once, and the fault says which limit."""
+    rig = Rig()
+    rig.run(1.0)
+    rig.send = {"hand", "shoulder", "glove"}
+    rig.run(1.0)
+    assert rig.core.mode == "failsafe"
+    rig.robot_p = v(*found)
+    rig.send = {"robot", "hand", "shoulder", "glove"}
+    back = rig.tick()
+    assert back.mode == "idle"
+    np.testing.assert_allclose(back.target_p, target, atol=1e-12)
+    assert back.faults == faults
 
 
 def test_failsafe_ignores_gestures_and_recovery_restarts_holds() -> None:
@@ -485,17 +521,110 @@ def test_bad_glove_samples_are_rejected() -> None:
     assert rig.run_until(3.0).mode == "operation"
 
 
+# --- disengaging faults: fc_heartbeat_lost, robot_outside_geofence, tracking_diverged --------
+
+
+def test_fc_heartbeat_lost_leaves_the_mode_for_idle_at_the_robots_pose() -> None:
+    """The link fault in Operation: idle at that tick, the target moving at the speed limit to
+    where the robot is; the core does not report the link's fault itself (the Pilot does)."""
+    rig = Rig()
+    rig.engage()
+    rig.hand_p = rig.hand_p + v(0.0, 0.3, 0.0)
+    moved = rig.run(1.0)
+    np.testing.assert_allclose(moved.target_p, [0.0, 0.3, 1.0], atol=1e-12)
+    rig.link_faults = (FC_HEARTBEAT_LOST,)
+    lost = rig.tick()
+    assert lost.mode == "idle" and lost.faults == ()
+    assert rig.changes()[-1] == (round(lost.t, 9), "operation", "idle", FC_HEARTBEAT_LOST)
+    np.testing.assert_allclose(lost.target_p, [0.0, 0.28, 1.0], atol=1e-12)
+    rig.hand_p = rig.hand_p + v(0.0, 0.5, 0.0)  # not followed any more
+    np.testing.assert_allclose(rig.run(1.0).target_p, [0.0, 0.0, 1.0], atol=1e-12)
+
+
+def test_fc_heartbeat_lost_refuses_every_gesture_and_a_fresh_hold_is_needed() -> None:
+    """Operation gesture shown from 0 with the flight controller unheard: refused at 3.0 as
+    fc_heartbeat_lost; heard again at 4.0 with the gesture still shown, the hold starts again
+    with the next sample (4.02) and Operation engages at 7.02."""
+    rig = Rig(gesture="operation", link_faults=(FC_HEARTBEAT_LOST,))
+    rig.run_until(3.98)
+    assert rig.refusals() == [(3.0, "operation", FC_HEARTBEAT_LOST)]
+    rig.link_faults = ()
+    rig.run_until(7.0)
+    assert rig.core.mode == "idle"
+    rig.tick()
+    assert rig.changes() == [(7.02, "idle", "operation", "gesture")]
+
+
+def test_robot_outside_the_geofence_leaves_the_mode() -> None:
+    """Measured 0.29 m outside the box: nothing; 0.31 m: robot_outside_geofence and idle at
+    once, the target staying in the box and moving at the speed limit."""
+    rig = Rig()
+    rig.engage()
+    rig.robot_p = v(0.0, 3.29, 1.0)
+    inside = rig.tick()
+    assert inside.mode == "operation" and inside.faults == ()
+    rig.robot_p = v(0.0, 3.31, 1.0)
+    out = rig.tick()
+    assert out.mode == "idle" and ROBOT_OUTSIDE_GEOFENCE in out.faults
+    assert rig.changes()[-1] == (round(out.t, 9), "operation", "idle", ROBOT_OUTSIDE_GEOFENCE)
+    np.testing.assert_allclose(out.target_p, [0.0, 0.02, 1.0], atol=1e-12)
+    assert GEOFENCE in out.faults  # idle holds the robot's pose, clamped into the box
+
+
+def test_tracking_diverged_in_operation_holds_where_the_robot_is() -> None:
+    """The robot stays put while its target goes 1.5 m away: once it has been more than 1 m
+    off for 1 s, idle with the target where the robot is (a re-seed), and the fault clears
+    after 1 s of holding there."""
+    rig = Rig()
+    rig.engage()
+    rig.hand_p = rig.hand_p + v(0.0, 1.5, 0.0)
+    rig.run(4.0)
+    far = next(r for r in rig.results if np.linalg.norm(r.target_p - rig.robot_p) > 1.0)
+    tripped_at = far.t + DT + 1.0  # the watch compares the robot with the last tick's target
+    tripped = next(r for r in rig.results if TRACKING_DIVERGED in r.faults)
+    assert tripped.t == pytest.approx(tripped_at)
+    assert rig.changes()[-1] == (round(tripped.t, 9), "operation", "idle", TRACKING_DIVERGED)
+    np.testing.assert_array_equal(tripped.target_p, rig.robot_p)
+    cleared = next(r for r in rig.results if FaultCleared(r.t, TRACKING_DIVERGED) in r.events)
+    assert cleared.t == pytest.approx(tripped.t + DT + 1.0)
+    np.testing.assert_array_equal(rig.results[-1].target_p, rig.robot_p)
+    assert rig.core.mode == "idle"
+
+
+def test_tracking_diverged_in_idle_reseeds_and_blocks_engaging() -> None:
+    """Idle, the robot carried 1.5 m away at 1.0 while the Operation gesture is shown from 0:
+    diverged at 2.0 (the target jumps to the robot, no mode change), so the hold completing at
+    3.0 is refused; cleared at 3.02, after which the gesture must be held afresh (6.04)."""
+    rig = Rig(gesture="operation")
+    rig.run_until(0.98)
+    rig.robot_p = v(1.5, 0.0, 1.0)
+    before = rig.run_until(1.98)
+    np.testing.assert_array_equal(before.target_p, [0.0, 0.0, 1.0])
+    tripped = rig.tick()
+    assert TRACKING_DIVERGED in tripped.faults and rig.changes() == []
+    np.testing.assert_array_equal(tripped.target_p, [1.5, 0.0, 1.0])
+    rig.run_until(3.0)
+    assert rig.refusals() == [(3.0, "operation", TRACKING_DIVERGED)]
+    assert FaultCleared(3.02, TRACKING_DIVERGED) in rig.tick().events
+    rig.run_until(6.02)
+    assert rig.core.mode == "idle"
+    rig.tick()
+    assert rig.changes() == [(6.04, "idle", "operation", "gesture")]
+
+
 # --- properties over random sessions ---------------------------------------------------------
 
 FAULTS_TO_INJECT = [
     "robot_drop",  # no robot samples
     "robot_untracked",
+    "robot_pushed",  # the robot is dragged at "push" m/s, faster than it follows its target
     "hand_drop",
     "hand_untracked",
     "hand_bad",  # NaN positions
     "shoulder_drop",
     "glove_drop",
     "glove_bad",  # NaN flexion
+    "fc_lost",  # the link fault fc_heartbeat_lost
 ]
 segments = st.fixed_dictionaries(
     {
@@ -508,10 +637,12 @@ segments = st.fixed_dictionaries(
         "reach": st.floats(0.0, 0.6),  # shoulder-to-hand, along x
         "fault": st.sampled_from([None] * len(FAULTS_TO_INJECT) + FAULTS_TO_INJECT),
         "aligned": st.sampled_from([True, True, False]),  # hand attitude = robot attitude
+        "push": st.tuples(*[st.floats(-10.0, 10.0)] * 3),
     }
 )
 ENGAGE = {"ticks": 155, "gesture": "operation", "hand_v": (0.0, 0.0, 0.0), "yaw_rate": 0.0,
-          "reach": 0.3, "fault": None, "aligned": True}  # fmt: skip
+          "reach": 0.3, "fault": None, "aligned": True, "push": (0.0, 0.0, 0.0)}  # fmt: skip
+MARGIN_M = CONFIG.safety.geofence_margin_m
 
 
 @dataclass
@@ -544,6 +675,9 @@ class World:
     last_hand: np.ndarray | None = None  # the last good hand position sent
     last_robot_t: float | None = None  # the last good robot sample's time
     robot_lost: bool = False  # the last robot sample sent was untracked
+    sent_robot_p: np.ndarray | None = None  # the robot position sent this tick, if tracked
+    link_faults: tuple[str, ...] = ()  # this tick's
+    unblocked_t: float = -math.inf  # when a disengaging fault or a failsafe last ended
     watch: GloveWatch = field(default_factory=GloveWatch)
 
     def send(self, core: Core, t: float, seg: dict) -> None:
@@ -551,12 +685,16 @@ class World:
         fault = seg["fault"]
         self.hand_p = np.clip(self.hand_p + DT * v(*seg["hand_v"]), [-6, -6, 0], [6, 6, 2.5])
         self.hand_yaw += DT * seg["yaw_rate"]
+        if fault == "robot_pushed":
+            self.robot_p = np.clip(self.robot_p + DT * v(*seg["push"]), [-8, -8, -1], [8, 8, 4])
         hand_q = self.robot_q if seg["aligned"] else yaw(math.degrees(self.hand_yaw))
         bodies = {}
+        self.sent_robot_p = None
         if fault != "robot_drop":
             tracked = fault != "robot_untracked"
             bodies["robot"] = PoseSample(self.robot_p.copy(), self.robot_q.copy(), tracked, t)
             self.last_robot_t = t if tracked else self.last_robot_t
+            self.sent_robot_p = self.robot_p.copy() if tracked else None
             self.robot_lost = not tracked
         if fault == "hand_bad":
             bodies["hand"] = PoseSample(v(math.nan, 0.0, 0.0), hand_q, True, t)
@@ -573,6 +711,7 @@ class World:
         elif fault != "glove_drop":
             core.on_glove(t, flex(seg["gesture"]))
             self.watch.sent(t, seg["gesture"])
+        self.link_faults = (FC_HEARTBEAT_LOST,) if fault == "fc_lost" else ()
 
     def follow(self, result: TickResult) -> None:
         """The robot follows its target (eq. (1), t_p = 0.3 s; attitude at once)."""
@@ -581,8 +720,19 @@ class World:
             self.robot_q = result.target_q.copy()
 
 
+def blocking(world: World, result: TickResult) -> set[str]:
+    """The disengaging faults standing at this tick (the core's and the link's)."""
+    return set(DISENGAGING) & {*result.faults, *world.link_faults}
+
+
+def outside_by(p: np.ndarray) -> float:
+    """How far a point is outside the geofence box (0 inside)."""
+    return float(np.linalg.norm(p - np.clip(p, LO, HI)))
+
+
 def check_mode_changes(world: World, result: TickResult, mode: str) -> str:
-    """Mode changes only by a full hold, a stale robot, or its recovery; the new mode."""
+    """Mode changes only by a full hold (not blocked, held afresh since the last block), a stale
+    robot, its recovery, or a disengaging fault (to idle); the new mode."""
     t = result.t
     for event in result.events:
         if not isinstance(event, ModeChanged):
@@ -591,24 +741,62 @@ def check_mode_changes(world: World, result: TickResult, mode: str) -> str:
         if event.reason == "gesture":
             assert world.watch.shown == GESTURE_OF_MODE[event.to_mode]
             assert world.watch.held() >= CONFIG.glove.hold_s - 1e-9
+            assert t - world.unblocked_t >= CONFIG.glove.hold_s - 1e-9
+            assert not blocking(world, result)
         elif event.reason == "robot_stale":
             old = world.last_robot_t is None or t - world.last_robot_t > 0.1 + 1e-9
             assert event.to_mode == "failsafe" and (old or world.robot_lost)
+        elif event.reason in DISENGAGING:
+            assert event.to_mode == "idle" and event.reason in blocking(world, result)
+            if event.reason == ROBOT_OUTSIDE_GEOFENCE:
+                assert world.sent_robot_p is not None
+                assert outside_by(world.sent_robot_p) > MARGIN_M
         else:
             assert (event.reason, event.from_mode, event.to_mode) == (
                 "robot_recovered", "failsafe", "idle")  # fmt: skip
         mode = event.to_mode
     assert result.mode == mode
+    if blocking(world, result):
+        assert mode in ("idle", "failsafe")
     return mode
 
 
+def recovered(result: TickResult) -> bool:
+    """The robot pose came back this tick (failsafe to idle)."""
+    return any(isinstance(e, ModeChanged) and e.reason == "robot_recovered" for e in result.events)
+
+
+def reseeded(result: TickResult) -> bool:
+    """The core re-seeded the safety filter at the robot's pose this tick."""
+    diverged = FaultRaised(result.t, TRACKING_DIVERGED, "")
+    return recovered(result) or diverged in result.events
+
+
+def check_reseed(world: World, result: TickResult) -> None:
+    """A re-seed: the target is where the robot is, moved into the box and out of the keep-out."""
+    p, q = result.target_p, result.target_q
+    assert p is not None and q is not None and world.sent_robot_p is not None
+    assert quat_error_angle(q, world.robot_q) < 1e-9
+    clamped = np.clip(world.sent_robot_p, LO, HI)
+    hand = world.last_hand
+    if hand is None or np.linalg.norm(clamped[:2] - hand[:2]) >= 1.5:
+        np.testing.assert_allclose(p, clamped, atol=1e-12)
+    else:
+        assert np.linalg.norm(p[:2] - hand[:2]) >= 1.5 - 1e-9
+        assert p[2] == clamped[2]
+
+
 def check_target(world: World, result: TickResult, prev: TickResult | None) -> None:
-    """Finite, in the box, rate-limited, and never entering the keep-out."""
+    """Finite and in the box; rate-limited and never entering the keep-out, except that a
+    re-seed puts it where the robot is (out of the keep-out)."""
     p, q = result.target_p, result.target_q
     assert p is not None and q is not None
     assert np.all(np.isfinite(p)) and np.all(np.isfinite(q))
     assert np.all(p >= LO - 1e-12) and np.all(p <= HI + 1e-12)
     if prev is None or prev.target_p is None or prev.target_q is None:
+        return
+    if reseeded(result):
+        check_reseed(world, result)
         return
     assert np.linalg.norm(p - prev.target_p) <= 0.02 + 1e-9
     assert quat_error_angle(q, prev.target_q) <= 0.03 + 1e-6
@@ -625,29 +813,38 @@ def check_target(world: World, result: TickResult, prev: TickResult | None) -> N
     session=st.lists(segments, min_size=1, max_size=5),
 )
 def test_random_sessions(robot0: tuple, engage_first: bool, session: list) -> None:
-    """Random hand, shoulder, robot and glove streams, with dropouts and bad samples.
+    """Random hand, shoulder, robot and glove streams, with dropouts, bad samples, a robot
+    dragged off (out of the geofence, away from its target) and a silent flight controller.
 
     Every tick: the target is finite, inside the geofence, moves at most 0.02 m and 0.03 rad,
-    and never enters the keep-out (if the hand walks onto it, it only backs away). A mode
-    changes by gesture only after that gesture was shown for hold_s without a break, to
-    failsafe only with a stale robot pose, and out of failsafe only to idle.
+    and never enters the keep-out (if the hand walks onto it, it only backs away), except on a
+    re-seed (recovery from failsafe, tracking_diverged raised), where it is the robot's pose
+    moved into the box and out of the keep-out. A mode changes by gesture only after that
+    gesture was shown for hold_s without a break and without a disengaging fault, to failsafe
+    only with a stale robot pose, out of failsafe only to idle, and to idle on a disengaging
+    fault, under which no mode but idle (or failsafe) is ever flown.
     """
     core = Core(CONFIG)
     world = World(robot_p=v(*robot0))
     world.hand_p = world.robot_p + v(-2.0, 0.0, 0.3)
     prev: TickResult | None = None
     mode = "idle"
+    blocked = False
     k = 0
     for seg in [ENGAGE] * engage_first + session:
         for _ in range(seg["ticks"]):
             t = k * DT
             k += 1
             world.send(core, t, seg)
-            result = core.tick(t)
+            result = core.tick(t, world.link_faults)
             mode = check_mode_changes(world, result, mode)
             if result.target_p is None:
                 assert world.last_robot_t is None
                 continue
+            now_blocked = bool(blocking(world, result))
+            if (blocked and not now_blocked) or recovered(result):
+                world.unblocked_t = t
+            blocked = now_blocked
             check_target(world, result, prev)
             prev = result
             world.follow(result)

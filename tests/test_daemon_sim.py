@@ -69,10 +69,18 @@ async def _follow(config: Config, folder: Path, **options: object) -> dict[str, 
     }
 
 
-def test_daemon_flies_the_world_in_operation_mode(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    ("mocap_rate_hz", "tick"),
+    [(120.0, "control tick free-running"), (200.0, "control tick phase-locked")],
+)
+def test_daemon_flies_the_world_in_operation_mode(
+    tmp_path: Path, mocap_rate_hz: float, tick: str
+) -> None:
     """Heartbeats at 1 Hz, setpoints at >= 95 Hz, Operation on a held gesture, the robot follows
-    the hand's displacement (0.3, 0, 0.2) m, the exit gesture returns to idle, SIGTERM exits 0."""
-    result = asyncio.run(_follow(loopback_config(), tmp_path))
+    the hand's displacement (0.3, 0, 0.2) m, the exit gesture returns to idle, SIGTERM exits 0;
+    with Motive at 120 Hz the control tick runs on its own deadlines, at 200 Hz on the frames."""
+    result = asyncio.run(_follow(loopback_config(), tmp_path, mocap_rate_hz=mocap_rate_hz))
+    assert tick in (tmp_path / "daemon.log").read_text()
     moved = result["moved"]
     assert isinstance(moved, np.ndarray)
     np.testing.assert_allclose(moved, [0.3, 0.0, 0.2], atol=0.03)

@@ -5,9 +5,12 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from teleopd.config import EstimationConfig, PlantConfig, RobotConfig
 from teleopd.control.allocation import PdController
@@ -176,6 +179,10 @@ def test_a_five_centimetre_jump_is_followed_without_a_velocity_spike() -> None:
     slew_s = 0.05 / CONFIG.reacquire_speed_m_s + CONFIG.outliers_before_reacquire / MOCAP_HZ
     settled = after[int(1.2 * slew_s * MOCAP_HZ) :]
     assert max(float(np.linalg.norm(s.p - jump)) for s in settled) < 0.002
+    # Invalid from the outlier that makes it a run until n samples agreed with the believed jump.
+    n = CONFIG.outliers_before_reacquire
+    assert [k for k, s in enumerate(after) if not s.valid] == list(range(n - 1, 2 * n))
+    assert (estimator.stats.reacquired, estimator.stats.restarts) == (1, 0)
 
 
 def test_an_attitude_jump_moves_the_rates_by_no_more_than_physics_allows() -> None:
@@ -246,3 +253,171 @@ def test_stale_estimate_is_invalid_and_extrapolation_is_capped() -> None:
     stale = estimator.predict(last + 1.0)
     assert not stale.valid
     assert stale.p[0] == pytest.approx(0.5 * (last + CONFIG.max_extrapolation_s), abs=1e-4)
+
+
+def _moving_at_0_1_m_s(stamp: Callable[[float], float], until: float = 4.0) -> Estimator:
+    """Mocap at 120 Hz of a robot moving along x at 0.1 m/s, stamped stamp(t); the estimator.
+
+    Errors are checked from 3.15 s on: back within 5 cm and 0.05 m/s of the truth.
+    """
+    estimator = Estimator()
+    errors = []
+    for k in range(1, round(until * 120)):
+        t = k / 120.0
+        estimator.on_mocap(stamp(t), np.array([0.1 * t, 0.0, 1.0]), IDENTITY_Q)
+        state = estimator.predict(max(stamp(t), t))
+        if t > 3.15:
+            errors.append((abs(state.p[0] - 0.1 * t), abs(state.v[0] - 0.1)))
+    worst = np.max(errors, axis=0)
+    assert worst[0] < 0.05 and worst[1] < 0.05, worst
+    return estimator
+
+
+def test_samples_with_compressed_times_are_recovered_from() -> None:
+    # Frames of 2.0-2.15 s read late, stamped on receipt 0.1 ms apart from 2.15 s: the first
+    # says the robot stopped for 150 ms, the rest that it then moved at 10 m/s. The filter used
+    # to slew onto the data with the wrong rates kept, and ran away (31 m after 9 s).
+    estimator = _moving_at_0_1_m_s(lambda t: 2.15 + 0.01 * (t - 2.0) if 2.0 < t <= 2.15 else t)
+    assert estimator.stats.outliers > 0 and estimator.stats.reacquired > 0
+
+
+def test_a_single_frame_stamped_late_is_recovered_from() -> None:
+    # The smallest trigger of the above: one frame stamped 150 ms late (the 17 after it then
+    # look older, and are ignored), so again "stopped for 150 ms", then at 0.1 m/s again.
+    stamp = {241: 2.15 + 0.01 / 120}
+    estimator = _moving_at_0_1_m_s(lambda t: stamp.get(round(t * 120), t))
+    assert (estimator.stats.out_of_order, estimator.stats.reacquired) == (17, 1)
+
+
+def test_a_burst_of_late_frames_is_recovered_from_within_0_3_s() -> None:
+    # The frames of 0.1 s at 1 m/s delivered together, stamped on receipt 0.1 ms apart.
+    rng = np.random.default_rng(1)
+    estimator, speed, worst = Estimator(), 1.0, 0.0
+    for k in range(480):
+        t = k / MOCAP_HZ
+        if k == 240:
+            for j in range(100):
+                taken = t - 0.1 + 0.1 * j / 100
+                p = np.array([speed * taken, 0.0, 1.0]) + rng.normal(0.0, 0.0005, 3)
+                estimator.on_mocap(t + j * 1e-4, p, IDENTITY_Q)
+        elif k < 240 or k > 243:
+            p = np.array([speed * t, 0.0, 1.0]) + rng.normal(0.0, 0.0005, 3)
+            estimator.on_mocap(t, p, IDENTITY_Q)
+            s = estimator.predict(t)
+            if t > 1.3:
+                assert s.valid
+                worst = max(worst, float(np.linalg.norm(s.v - [speed, 0.0, 0.0])))
+    assert worst < 0.03
+
+
+def test_an_estimate_a_run_of_samples_disagrees_with_is_invalid_until_one_agrees() -> None:
+    estimator = Estimator()
+    _hold_still(estimator, 1.0)
+    n, last = CONFIG.outliers_before_reacquire, 239 / MOCAP_HZ
+    for k in range(1, n + 1):
+        t = last + k / MOCAP_HZ
+        assert not estimator.on_mocap(t, np.array([0.05, 0.0, 0.0]), IDENTITY_Q)
+        s = estimator.predict(t)
+        assert s.valid == (k < n)  # a shorter run may be spikes; this one is not
+        assert s.age_s == pytest.approx(k / MOCAP_HZ)  # to the newest sample it agreed with
+    t = last + (n + 1) / MOCAP_HZ
+    assert estimator.on_mocap(t, np.zeros(3), IDENTITY_Q)
+    assert estimator.predict(t).valid
+    assert estimator.stats.outliers == n and estimator.stats.reacquired == 0
+
+
+@pytest.mark.parametrize(("speed", "spin"), [(3.0, 0.0), (0.0, 5.0)], ids=["moving", "spinning"])
+def test_data_the_rates_cannot_follow_restarts_the_filter(speed: float, spin: float) -> None:
+    # At rest, then data moving at 3 m/s (or spinning at 5 rad/s) at once, e.g. a swapped rigid
+    # body: more than the robot's acceleration allows. Believed as a jump after a run of
+    # outliers, it does not explain the next sample either, which restarts the filter on it.
+    # Invalid from the run's last outlier until the restarted filter has agreed as many times.
+    estimator, n, last = Estimator(), CONFIG.outliers_before_reacquire, 239 / MOCAP_HZ
+    _hold_still(estimator, 1.0)
+
+    def truth(k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Position and attitude k samples after the robot was last at rest."""
+        return np.array([speed * k / MOCAP_HZ, 0.0, 0.0]), quat_exp(
+            np.array([0.0, 0.0, spin * k / MOCAP_HZ])
+        )
+
+    states, outliers, restarts = [], [], []
+    for k in range(1, 120):
+        estimator.on_mocap(last + k / MOCAP_HZ, *truth(k))
+        states.append(estimator.predict(last + k / MOCAP_HZ))
+        outliers.append(estimator.stats.outliers)
+        restarts.append(estimator.stats.restarts)
+    assert (outliers[-1], estimator.stats.reacquired, restarts[-1]) == (n, 1, 1)
+    run, restart = outliers.index(n), restarts.index(1)
+    assert [i for i, s in enumerate(states) if not s.valid] == list(range(run, restart + n))
+    p, q = truth(restart + 1)  # states[i] follows sample k = i + 1
+    restarted = np.concatenate((states[restart].p, states[restart].q))
+    np.testing.assert_allclose(restarted, [*p, *q], atol=1e-4)  # on the sample (or kept at rest)
+    for i, omega_tol in ((restart + n, 0.5), (len(states) - 1, 0.001)):  # valid again, and later
+        p, q = truth(i + 1)
+        s = states[i]
+        np.testing.assert_allclose(s.p, p, atol=0.001)
+        np.testing.assert_allclose(s.v, [speed, 0, 0], atol=0.05)
+        np.testing.assert_allclose(quat_log(quat_mul(quat_conj(q), s.q)), 0, atol=0.002)
+        np.testing.assert_allclose(s.omega, [0, 0, spin], atol=omega_tol)
+
+
+def test_an_outlier_after_a_dropout_restarts_the_filter_at_once() -> None:
+    # No sample for longer than max_extrapolation_s, then one beyond even the widened gate:
+    # nothing to slew from, so no run of outliers is waited for.
+    estimator, n = Estimator(), CONFIG.outliers_before_reacquire
+    _hold_still(estimator, 1.0)
+    t = 1.0 + CONFIG.max_extrapolation_s + 0.05
+    assert not estimator.predict(t).valid  # stale
+    p = np.array([2.0, 0.0, 1.0])
+    assert estimator.on_mocap(t, p, IDENTITY_Q)
+    s = estimator.predict(t)
+    np.testing.assert_allclose(np.concatenate((s.p, s.v)), [*p, 0, 0, 0])
+    assert (estimator.stats.outliers, estimator.stats.restarts) == (0, 1)
+    valid = [s.valid]
+    for k in range(1, n + 1):
+        estimator.on_mocap(t + k / MOCAP_HZ, p, IDENTITY_Q)
+        valid.append(estimator.predict(t + k / MOCAP_HZ).valid)
+    assert valid == [False] * n + [True]  # restarting until n samples agreed
+
+
+@st.composite
+def _bunched_stamps(draw: st.DrawFn) -> list[float]:
+    """Stamps of 3 s of samples at 240 Hz, with up to three runs of frames (in the first 2 s)
+    read late together and stamped on receipt: increasing, bunched, never before taken."""
+    stamps = [k / MOCAP_HZ for k in range(720)]
+    for _ in range(draw(st.integers(0, 3))):
+        length = draw(st.integers(2, 40))
+        end = draw(st.integers(length, 480))
+        spacing = draw(st.floats(1e-7, 1.0 / (MOCAP_HZ * length)))
+        received = stamps[end]
+        for j, k in enumerate(range(end - length + 1, end + 1)):
+            stamps[k] = max(stamps[k], received + j * spacing)
+    assume(all(b > a for a, b in itertools.pairwise(stamps)))
+    return stamps
+
+
+def _smooth(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A smooth flight (under 1 m/s², 0.5 rad/s): position, velocity and attitude at t."""
+    p = np.array([0.3 * math.sin(1.5 * t), 0.2 * math.cos(t), 1.0 + 0.1 * math.sin(2 * t)])
+    v = np.array([0.45 * math.cos(1.5 * t), -0.2 * math.sin(t), 0.2 * math.cos(2 * t)])
+    return p, v, euler_to_quat(0.2 * math.sin(t), 0.1 * math.cos(2 * t), 0.5 * t)
+
+
+@settings(max_examples=40, deadline=None)
+@given(_bunched_stamps(), st.integers(0, 2**32 - 1))
+def test_bunched_stamps_of_a_smooth_flight_end_near_the_truth(
+    stamps: list[float], seed: int
+) -> None:
+    # One second after the last run, whatever the runs did, the estimate tracks again.
+    rng = np.random.default_rng(seed)
+    estimator = Estimator()
+    for k, stamp in enumerate(stamps):
+        p, _, q = _smooth(k / MOCAP_HZ)
+        estimator.on_mocap(stamp, p + rng.normal(0.0, 0.0005, 3), q)
+    p, v, q = _smooth(stamps[-1])
+    s = estimator.predict(stamps[-1])
+    assert s.valid
+    assert float(np.linalg.norm(s.p - p)) < 0.002
+    assert float(np.linalg.norm(s.v - v)) < 0.04
+    assert float(np.linalg.norm(quat_log(quat_mul(quat_conj(q), s.q)))) < 0.002

@@ -29,7 +29,6 @@ import pytest
 from protocol.telemetry import Status
 from teleopd.config import Config
 from teleopd.core import Core, PoseSample
-from teleopd.estimation import Estimator
 from teleopd.mocap import MocapClient, MocapFrame
 from teleopd.sim.motive import FakeMotiveServer
 from teleopd.sim.runner import SimSession
@@ -295,8 +294,10 @@ def test_hand_occluded_for_2s_freezes_the_target(tmp_path: Path) -> None:
 
 def test_robot_lost_goes_failsafe_and_comes_back_idle_at_its_pose(tmp_path: Path) -> None:
     """Robot untracked 1.5 s in Operation: failsafe within a tick, level hover after 0.5 s; when
-    it is seen again, idle holding its current pose (never the old target, never Operation)."""
+    it is seen again, idle holding its current pose from the first idle status on (never the
+    old target, never Operation), so it is not pulled back to where it was lost."""
     config = loopback_config()
+    max_step = config.safety.max_speed_m_s / config.modes.rate_hz
 
     async def run() -> dict[str, Any]:
         async with _flight(config, tmp_path) as (session, _):
@@ -322,9 +323,7 @@ def test_robot_lost_goes_failsafe_and_comes_back_idle_at_its_pose(tmp_path: Path
         return {
             "failsafe": failsafe,
             "idle": idle,
-            "idle_at": idle_at,
             "after": after,
-            "after_times": after_times,
             "times": {
                 "failsafe_ms": _ms(failsafe_at - lost),
                 "level_hover_ms": _ms(level_at - lost),
@@ -339,50 +338,40 @@ def test_robot_lost_goes_failsafe_and_comes_back_idle_at_its_pose(tmp_path: Path
     assert "robot_stale" in result["failsafe"].faults
     assert result["times"]["failsafe_ms"] < 100.0
     idle = result["idle"]
-    assert idle.robot_p is not None
+    assert idle.robot_p is not None and idle.target_p is not None
     assert all(s.mode == "idle" for s in result["after"])
-    # The target slides from the failsafe's hold to the pose the robot was seen at again, at the
-    # speed limit, and stays there.
+    # The first idle target is the robot's pose at recovery (the status may be a tick later, the
+    # robot a tick's motion on), and it is held from then on: no slide from the old hold.
+    gap = float(np.linalg.norm(np.subtract(idle.target_p, idle.robot_p)))
+    assert gap <= max_step
     targets = np.array([s.target_p for s in result["after"]])
-    distance = np.linalg.norm(targets - np.array(idle.robot_p), axis=1)
-    assert np.all(np.diff(distance) <= 1e-9)
-    assert distance[-1] < 1e-6
-    arrival = result["after_times"][int(np.argmax(distance < 1e-6))] - result["idle_at"]
+    assert np.linalg.norm(targets - targets[0], axis=1).max() < 1e-9
     RESULTS["robot_lost_1_5s"] = {
         **result["times"],
-        "target_at_robot_ms": _ms(arrival),
+        "first_idle_target_to_robot_m": round(gap, 4),
         "drift_m": result["drift_m"],
         "excursion_after_found_m": result["excursion_m"],
         **_stats(tmp_path),
     }
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="teleopd.core: on recovery from a lost robot pose the safety filter's rate limiter "
-    "carries the failsafe's hold over, so the idle target starts where the robot was lost and "
-    "slides to where it is now at max_speed_m_s (1 s for 1 m of drift): the controller pulls "
-    "the robot back towards the old position, against the documented reaction (idle holding "
-    "the robot's current pose, never an old target)",
-)
 def test_recovery_from_a_lost_robot_pose_targets_where_it_is_now() -> None:
     """Sans-I/O: the robot is lost for 2 s and seen again 1 m away; the first idle target is
     where it is now."""
     core = Core(loopback_config())
     q = np.array([1.0, 0.0, 0.0, 0.0])
-    t = 0.0
     for k in range(50):
         t = 0.02 * k
         core.on_mocap(t, {"robot": PoseSample(np.array([0.0, 0.0, 1.0]), q, True, t)})
         core.tick(t)
-    for k in range(50, 150):
-        assert core.tick(0.02 * k).mode == "failsafe"
+    modes = [core.tick(0.02 * k).mode for k in range(50, 150)]
+    assert modes == ["idle"] * 5 + ["failsafe"] * 95  # last pose at 0.98: stale from 1.1 s
     t = 0.02 * 150
     seen = np.array([1.0, 0.0, 1.0])
     core.on_mocap(t, {"robot": PoseSample(seen, q, True, t)})
     result = core.tick(t)
     assert result.mode == "idle" and result.target_p is not None
-    np.testing.assert_allclose(result.target_p, seen, atol=0.02)
+    np.testing.assert_array_equal(result.target_p, seen)
 
 
 def test_glove_stopped_mid_gesture_never_completes_it(tmp_path: Path) -> None:
@@ -430,8 +419,10 @@ def test_glove_stopped_mid_gesture_never_completes_it(tmp_path: Path) -> None:
 
 
 def test_fc_heartbeat_lost_and_back(tmp_path: Path) -> None:
-    """The flight controller's HEARTBEATs stop (its attitude stream goes on): fc_heartbeat_lost
-    within 3 intervals of the last one, setpoints go on, the fault clears on the next one."""
+    """The flight controller's HEARTBEATs stop in Operation (its attitude stream goes on):
+    fc_heartbeat_lost within 3 intervals of the last one and idle holding the robot's pose
+    within a mode tick of it, setpoints going on all the while; the fault clears on the next
+    heartbeat and the mode stays idle (no gesture is shown to engage again)."""
     config = loopback_config()
     interval = config.mavlink.heartbeat_interval_s
     limit = interval * config.mavlink.heartbeat_missed_max
@@ -446,32 +437,46 @@ def test_fc_heartbeat_lost_and_back(tmp_path: Path) -> None:
                     beats.append(session.world.clock(now))
 
             proxy.taps.append(tap)
-            await session.telemetry.wait_for(_robot_seen, timeout_s=10.0)
-            await session.telemetry.wait_for(lambda s: "fc_heartbeat_lost" not in s.faults, 5.0)
+            await _engaged(session)
+            assert "fc_heartbeat_lost" not in session.telemetry.statuses[-1].faults
             proxy.set_faults("to_client", Faults(drop=1.0, only=is_mavlink_heartbeat))
             cut = _now(session)
             last_beat = beats[-1]
             commands = session.world.trace.commands
             _, lost_at = await _first(session, lambda s: "fc_heartbeat_lost" in s.faults, 5.0, cut)
+            _, idle_at = await _first(session, lambda s: s.mode == "idle", 1.0, cut)
             sent_meanwhile = session.world.trace.commands - commands
+            await _until(session, idle_at + 0.5)
             proxy.set_faults("to_client", PASS)
             restored, restored_at = len(beats), _now(session)
             _, back_at = await _first(
                 session, lambda s: "fc_heartbeat_lost" not in s.faults, interval + 1.0, restored_at
             )
             first_beat = beats[restored]
+            await _until(session, back_at + 1.0)
+            before = _statuses(session, cut, lost_at)
+            after = _statuses(session, idle_at)
         return {
             "react": lost_at - last_beat,
+            "idle_after_fault": idle_at - lost_at,
             "recover": back_at - first_beat,
             "sent_meanwhile": sent_meanwhile,
+            "before": before,
+            "after": after,
+            "log": (tmp_path / "daemon.log").read_text(),
         }
 
     result = asyncio.run(run())
     assert limit <= result["react"] <= limit + 0.1
+    assert all(s.mode == "operation" for s in result["before"])
+    assert 0.0 <= result["idle_after_fault"] <= 2.0 / config.modes.rate_hz + STATUS_PERIOD_S
+    assert all(s.mode == "idle" for s in result["after"])  # also once the fault has cleared
+    assert "to_mode='idle', reason='fc_heartbeat_lost'" in result["log"]
     assert 0.0 <= result["recover"] <= 0.1
     assert result["sent_meanwhile"] > 0.9 * 100 * limit  # control went on at 100 Hz
     RESULTS["fc_heartbeat_lost"] = {
         "react_ms_after_last_heartbeat": _ms(result["react"]),
+        "idle_ms_after_fault": _ms(result["idle_after_fault"]),
         "recover_ms_after_first_heartbeat": _ms(result["recover"]),
         **_stats(tmp_path),
     }
@@ -596,30 +601,3 @@ def test_frames_read_late_keep_their_own_sample_times() -> None:
         assert t == pytest.approx(sent - server.latency_s, abs=1e-3)
     spacing = np.diff([t for _, t in late])
     np.testing.assert_allclose(spacing, 1 / 120.0, atol=1e-4)
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="teleopd.estimation: twelve mocap samples of a robot moving at 0.1 m/s, stamped "
-    "within 2 ms of each other (frames read late with receive-time stamps, as teleopd.mocap "
-    "did before it used the transmit stamps; still the case for frames without usable stamps), "
-    "make the position filter diverge for good: the estimate runs away at a growing speed (1.4 "
-    "m off after 2 s, 31 m after 9 s), every later measurement is gated as an outlier, the "
-    "reacquire never catches up, and State.valid stays True, so the MPC flies the robot away "
-    "(seen in a soak: 22 m in 3 s)",
-)
-def test_the_estimator_recovers_from_samples_with_compressed_times() -> None:
-    """Sans-I/O: after twelve samples stamped 0.2 ms apart, the estimate is back within 5 cm and
-    0.05 m/s of the truth within a second."""
-    estimator = Estimator(loopback_config().estimation)
-    q = np.array([1.0, 0.0, 0.0, 0.0])
-    errors = []
-    for k in range(1, 480):
-        t = k / 120.0
-        stamp = 2.15 + 0.01 * (t - 2.0) if 2.0 < t <= 2.15 else t
-        estimator.on_mocap(stamp, np.array([0.1 * t, 0.0, 1.0]), q)
-        state = estimator.predict(max(stamp, t))
-        if t > 3.15:
-            errors.append((abs(state.p[0] - 0.1 * t), abs(state.v[0] - 0.1)))
-    worst = np.max(errors, axis=0)
-    assert worst[0] < 0.05 and worst[1] < 0.05, worst

@@ -172,9 +172,15 @@ def test_doubling_delta_r_doubles_how_fast_the_spherical_radius_grows(reach: Ses
     1.0 m/s is also the safety filter's target speed limit, whose step is the limit times the
     time since the last tick, capped at one period: early ticks (jitter) cost up to a few
     percent, hence 3 % there."""
-    config = with_settings(reach.config, ["modes.spherical.delta_r_m=0.02"])
+    # The replay is open loop: the recorded robot does not follow the faster target, so past
+    # 1 m of lag for 1 s the divergence watch would (rightly) disengage; it is widened here.
+    settings = ["modes.spherical.delta_r_m=0.02", "safety.tracking_error_max_m=100.0"]
+    config = with_settings(reach.config, settings)
     report = compare(reach, config, replay(reach, config))
-    assert report.config_changes == [("modes.spherical.delta_r_m", 0.01, 0.02)]
+    assert sorted(report.config_changes) == [
+        ("modes.spherical.delta_r_m", 0.01, 0.02),
+        ("safety.tracking_error_max_m", 1.0, 100.0),
+    ]
     assert report.modes_same
     assert [c.mode for c in report.modes_recorded] == ["idle", "operation", "spherical", "idle"]
     ticks_beyond = _beyond_d_max_ticks(reach.records, reach.config.modes.spherical.d_max_m)

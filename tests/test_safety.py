@@ -14,9 +14,12 @@ from teleopd.geometry import euler_to_quat, quat_error_angle, quat_from_axis_ang
 from teleopd.safety import (
     GEOFENCE,
     KEEPOUT,
+    ROBOT_OUTSIDE_GEOFENCE,
+    TRACKING_DIVERGED,
     BodyTrack,
     Failsafe,
     PoseSample,
+    RobotWatch,
     SafetyFilter,
     flexion_problem,
     level_attitude,
@@ -47,7 +50,7 @@ def sample(
 def started(p: np.ndarray, q: np.ndarray = UNIT_Q, config: SafetyConfig = SAFETY) -> SafetyFilter:
     """A filter whose last target is (p, q) at t = 0."""
     f = SafetyFilter(config, RATE_HZ)
-    f.start(p, q, 0.0)
+    f.start(p, q, None, 0.0)
     return f
 
 
@@ -260,6 +263,54 @@ def test_hand_exactly_under_a_target_inside_the_disc() -> None:
     np.testing.assert_allclose(out.p, [0.02, 0.0, 1.0], atol=1e-12)
 
 
+@pytest.mark.parametrize(
+    ("robot", "hand", "seed"),
+    [
+        ((1.0, 2.0, 1.0), None, (1.0, 2.0, 1.0)),
+        ((5.0, -4.0, 2.5), None, (3.5, -3.0, 2.0)),  # outside the box: its nearest point
+        ((0.5, 0.0, 1.0), (0.0, 0.0, 1.3), (1.5, 0.0, 1.0)),  # in the keep-out: to the rim
+        ((0.0, 0.0, 1.0), (0.0, 0.0, 0.5), (1.5, 0.0, 1.0)),  # straight above the hand: +x
+    ],
+)
+def test_start_seeds_at_the_nearest_safe_point(
+    robot: tuple[float, ...], hand: tuple[float, ...] | None, seed: tuple[float, ...]
+) -> None:
+    """A (re-)seed at a robot pose is that pose moved into the box and out of the keep-out."""
+    f = SafetyFilter(SAFETY, RATE_HZ)
+    f.start(v(*robot), UNIT_Q, None if hand is None else v(*hand), 3.0)
+    np.testing.assert_allclose(f.last[0], seed, atol=1e-12)
+    out = f.apply(v(*robot), UNIT_Q, None if hand is None else v(*hand), 3.02)
+    np.testing.assert_allclose(out.p, seed, atol=1e-12)  # the mode's own target: no step
+
+
+def test_robot_watch_geofence_margin() -> None:
+    """robot_outside_geofence only beyond 0.3 m outside the box (any side, by distance)."""
+    watch = RobotWatch(SAFETY)
+    for p, outside in [((3.79, 0.0, 1.0), False), ((3.81, 0.0, 1.0), True),
+                       ((0.0, 0.0, -0.31), True), ((3.7, 3.2, 1.0), False),
+                       ((3.75, 3.25, 1.0), True)]:  # fmt: skip
+        faults = watch.update(0.0, v(*p), True, v(*p))
+        assert (ROBOT_OUTSIDE_GEOFENCE in faults) is outside, p
+
+
+def test_robot_watch_divergence_timing() -> None:
+    """More than 1 m off from 0.0: raised at 1.0; back within it from 1.5: cleared at 2.5. A tick
+    without a fresh pose restarts the clock but keeps the fault as it was."""
+    watch = RobotWatch(SAFETY)
+    target = v(0.0, 0.0, 1.0)
+    off, near = v(1.01, 0.0, 1.0), v(0.99, 0.0, 1.0)
+    assert watch.update(0.0, off, True, target) == set()
+    assert watch.update(0.98, off, True, target) == set()
+    assert watch.update(1.0, off, True, target) == {TRACKING_DIVERGED}
+    assert watch.update(1.5, near, True, target) == {TRACKING_DIVERGED}
+    assert watch.update(1.6, near, False, target) == {TRACKING_DIVERGED}  # stale: clock stops
+    assert watch.update(1.7, near, True, target) == {TRACKING_DIVERGED}
+    assert watch.update(2.68, near, True, target) == {TRACKING_DIVERGED}
+    assert watch.update(2.7, near, True, target) == set()
+    assert watch.update(2.72, off, True, target) == set()  # the clock starts again
+    assert watch.update(3.7, near, True, target) == set()
+
+
 # --- the filter: properties ------------------------------------------------------------------
 
 coord = st.floats(-6.0, 6.0, allow_nan=False)
@@ -305,6 +356,26 @@ def test_filter_invariants(start: tuple[float, float, float], ticks: list) -> No
             else:
                 assert after >= before - 1e-9
         prev_p, prev_q = out.p, out.q
+
+
+@settings(max_examples=200, deadline=None)
+@given(robot=point, hand=st.one_of(st.none(), point))
+def test_seed_is_in_the_box_and_out_of_the_keepout(
+    robot: tuple[float, float, float], hand: tuple[float, float, float] | None
+) -> None:
+    """Wherever the robot is found: the seed is in the box, outside the disc, the robot's pose
+    clamped to the box if that is outside the disc, at its clamped height always."""
+    f = SafetyFilter(SAFETY, RATE_HZ)
+    f.start(v(*robot), UNIT_Q, None if hand is None else v(*hand), 0.0)
+    seed = f.last[0]
+    lo, hi = np.array(SAFETY.geofence_min_m), np.array(SAFETY.geofence_max_m)
+    clamped = np.clip(v(*robot), lo, hi)
+    assert np.all(seed >= lo - 1e-12) and np.all(seed <= hi + 1e-12)
+    assert seed[2] == clamped[2]
+    if hand is None or np.linalg.norm(clamped[:2] - v(*hand)[:2]) >= 1.5:
+        np.testing.assert_allclose(seed, clamped, atol=1e-12)
+    else:
+        assert np.linalg.norm(seed[:2] - v(*hand)[:2]) >= 1.5 - 1e-9
 
 
 @settings(max_examples=100, deadline=None)

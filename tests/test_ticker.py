@@ -62,3 +62,43 @@ def test_a_stall_skips_ticks_and_counts_them(
     assert offsets[3] == offsets[2] + 1 + missed[3]
     assert missed[3] >= 4
     assert all(b > a for a, b in itertools.pairwise(offsets))
+
+
+async def _shifted_and_early(period_s: float) -> tuple[list[float], float]:
+    """Tick 1 shifts later deadlines by +2 ms; tick 3 fires tick 4 at once. Deadlines seen."""
+    deadlines: list[float] = []
+    done = asyncio.get_running_loop().create_future()
+    start = time.monotonic() + period_s
+    fired_early_at = 0.0
+
+    def on_tick(now: float, deadline: float, missed: int) -> None:
+        nonlocal fired_early_at
+        deadlines.append(deadline)
+        if len(deadlines) == 1:
+            tick.shift(0.002)
+        elif len(deadlines) == 3:
+            fired_early_at = time.monotonic()
+            tick.fire_early()  # re-enters on_tick for the next deadline, ahead of it
+        elif len(deadlines) == 6 and not done.done():
+            done.set_result(None)
+
+    tick = Ticker(period_s, on_tick, start=start)
+    try:
+        await asyncio.wait_for(done, timeout=10.0)
+    finally:
+        tick.close()
+    return [d - start for d in deadlines], fired_early_at - start
+
+
+@pytest.mark.parametrize("timerfd", [True, False])
+def test_shift_moves_later_deadlines_and_fire_early_serves_the_next_one_once(
+    monkeypatch: pytest.MonkeyPatch, timerfd: bool
+) -> None:
+    if not timerfd:
+        monkeypatch.setattr(ticker_module, "_LIBC", None)
+    elif ticker_module._LIBC is None:
+        pytest.skip("no timerfd on this system")
+    offsets, early_at = asyncio.run(_shifted_and_early(0.01))
+    expected = [0.0] + [k * 0.01 + 0.002 for k in range(1, 6)]
+    assert offsets == pytest.approx(expected, abs=1e-9)  # each deadline served exactly once
+    assert early_at < offsets[3]  # tick 4 ran before its deadline

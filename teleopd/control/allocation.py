@@ -31,6 +31,8 @@ from teleopd.geometry import (
 )
 
 _Z = np.array([0.0, 0.0, 1.0])
+LEVEL_HOVER_THRUST_BAND = (0.5, 1.5)
+"""The level hover's total thrust, as fractions of the weight: it neither drops nor climbs hard."""
 
 
 def wrench_matrix(airframe: Airframe) -> Array:
@@ -137,5 +139,29 @@ class PdController:
     def level_hover(
         self, p: Array, v: Array, q: Array, omega: Array, target_p: Array
     ) -> Allocation:
-        """Setpoints that hold target_p level, keeping the current heading (the failsafe hover)."""
-        return self.command(p, v, q, omega, target_p, yaw_only(q))
+        """Setpoints that hold target_p level, keeping the current heading (the failsafe hover).
+
+        The total thrust stays within LEVEL_HOVER_THRUST_BAND of the weight's: a command outside
+        it is blended towards the plain hover (the weight alone, allocated) until it is on the
+        band's edge, so rates no real robot has cannot command full thrust through the rate and
+        lead terms. A blend of two setpoints within the actuator limits is within them too.
+        """
+        command = self.command(p, v, q, omega, target_p, yaw_only(q))
+        af = self.airframe
+        weight = af.mass * af.gravity
+        hover = self.allocator.allocate(np.array([0.0, 0.0, weight]), np.zeros(3))
+        low, high = LEVEL_HOVER_THRUST_BAND
+        total, base = float(np.sum(command.thrust)), float(np.sum(hover.thrust))
+        bound = float(np.clip(total, low * weight, high * weight))
+        if total == bound:
+            return command
+        # The command's share of the blend; 0 (the hover) if even that is off the band (a
+        # thrust_min above a quarter of the band's top).
+        share = (bound - base) / (total - base) if total != base else 0.0
+        share = min(max(share, 0.0), 1.0)
+        return Allocation(
+            hover.thrust + share * (command.thrust - hover.thrust),
+            hover.servo + share * (command.servo - hover.servo),
+            valid=command.valid,
+            saturated=True,
+        )

@@ -82,6 +82,30 @@ _ACCEPTED = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCU
 _TIME_LIMIT = osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED
 
 
+class Plan:
+    """The horizon behind one tick's command, expanded only when asked for: the daemon never
+    reads it, and expanding it every tick cost 40 us of a 450 us step (replay, this machine)."""
+
+    def __init__(
+        self, model: RobotModel, x_bar: Array, u: Array, n: int, z: Array | None, w: Array | None
+    ) -> None:
+        """Plan from x_bar: error states z (n, 16) and input deviations w (n, 8) from u, or
+        (z, w None) u and x_bar held over the horizon (the fallback flew)."""
+        self._model, self._x_bar, self._u, self._n, self._z, self._w = model, x_bar, u, n, z, w
+
+    def states(self) -> Array:
+        """(N + 1, 17) predicted states, [0] the measured one."""
+        if self._z is None:
+            return np.tile(np.nan_to_num(self._x_bar), (self._n + 1, 1))
+        return np.vstack((self._x_bar, self._model.retract(self._x_bar, self._z)))
+
+    def inputs(self) -> Array:
+        """(N, 8) predicted inputs."""
+        if self._w is None:
+            return np.tile(self._u, (self._n, 1))
+        return self._u + self._w
+
+
 @dataclass(frozen=True)
 class MpcResult:
     """One tick's command and what the solver saw."""
@@ -91,11 +115,20 @@ class MpcResult:
     solve_ms: float  # wall time of the whole step (linearize, update, solve, extract)
     status: str  # OSQP's status text, or "invalid input"
     fault: str | None  # None, "mpc_failed" or "mpc_overrun": the fallback flew this tick
-    predicted_x: Array  # (N + 1, 17) predicted states, [0] the measured one (held on a fault)
-    predicted_u: Array  # (N, 8) predicted inputs (held on a fault)
+    plan: Plan  # the predicted horizon (held on a fault)
     disturbance: Array  # (6,) estimated world linear and body angular acceleration
     iterations: int  # OSQP iterations
     relinearized: bool  # the dynamics matrices were refreshed this tick
+
+    @property
+    def predicted_x(self) -> Array:
+        """(N + 1, 17) predicted states, [0] the measured one (held on a fault)."""
+        return self.plan.states()
+
+    @property
+    def predicted_u(self) -> Array:
+        """(N, 8) predicted inputs (held on a fault)."""
+        return self.plan.inputs()
 
 
 class _Triplets:
@@ -480,19 +513,20 @@ class Mpc:
         else:
             self.observer.skip()
         if fault is None:
-            sol = result.x
-            pred_u = self._u_bar + sol[self._iw : self._is].reshape(n, NU)
-            pred_x = np.empty((n + 1, STATE_DIM))
-            pred_x[0] = x_bar
-            pred_x[1:] = self.model.retract(x_bar, sol[: n * NE].reshape(n, NE)[:, :ERROR_DIM])
-            u = np.clip(pred_u[0], self.u_min, self.u_max)
+            sol = np.array(result.x)  # OSQP's own buffer is overwritten by the next solve
+            z = sol[: n * NE].reshape(n, NE)[:, :ERROR_DIM]
+            w = sol[self._iw : self._is].reshape(n, NU)
+            plan_u = self._u_bar
+            u = np.clip(plan_u + w[0], self.u_min, self.u_max)
         else:
             u = np.clip(self._fallback(x_bar, target_p, target_q), self.u_min, self.u_max)
-        if not np.all(np.isfinite(u)):
+        if not math.isfinite(float(u.sum())):
             u, fault = self.model.hover_input(), "mpc_failed"
-        if fault is not None:
-            pred_u = np.tile(u, (n, 1))
-            pred_x = np.tile(np.nan_to_num(x_bar), (n + 1, 1))
+        plan = (
+            Plan(self.model, x_bar, plan_u, n, z, w)
+            if fault is None
+            else Plan(self.model, x_bar, u, n, None, None)
+        )
         self._u_bar = u
         return MpcResult(
             thrust=u[THRUST].copy(),
@@ -500,8 +534,7 @@ class Mpc:
             solve_ms=(time.perf_counter() - start) * 1e3,
             status=status,
             fault=fault,
-            predicted_x=pred_x,
-            predicted_u=pred_u,
+            plan=plan,
             disturbance=self._dist.copy(),
             iterations=iterations,
             relinearized=relinearized,
@@ -594,7 +627,7 @@ class Mpc:
             or (time.perf_counter() - start) * 1e3 > self.cfg.time_budget_ms
         ):
             return "mpc_overrun"
-        if status_val not in _ACCEPTED or not np.all(np.isfinite(sol)):
+        if status_val not in _ACCEPTED or not math.isfinite(float(sol.sum())):
             return "mpc_failed"
         return None
 

@@ -99,5 +99,7 @@ FAULT_WORDS: Final[dict[str, str]] = {
     "no_robot_pose": "Robot position unknown",
     "keepout": "Too close to the operator, backing off",
     "geofence": "Target held at the geofence",
+    "robot_outside_geofence": "Robot outside the geofence",
+    "tracking_diverged": "Robot not following: holding",
 }
 """Fault short names in words; unknown names are shown as they come."""

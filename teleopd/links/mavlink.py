@@ -177,12 +177,3 @@ async def open_link(url: str, codec: MavlinkCodec, on_messages: OnMessages) -> M
         remote_addr=None if learn_peer else address,
     )
     return link
-
-
-async def every(period_s: float, action: Callable[[float], object]) -> None:
-    """Call action(now) at once and then every period_s (time.monotonic()) until cancelled."""
-    deadline = time.monotonic()
-    while True:
-        action(time.monotonic())
-        deadline = max(deadline + period_s, time.monotonic())  # after a stall, skip missed ticks
-        await asyncio.sleep(deadline - time.monotonic())

@@ -72,11 +72,7 @@ class Ticker:
         if _LIBC is not None:
             self._fd = _LIBC.timerfd_create(_CLOCK_MONOTONIC, _TFD_NONBLOCK | _TFD_CLOEXEC)
         if self._fd >= 0:
-            spec = _Itimerspec(_timespec(period_s), _timespec(self._start))
-            if _LIBC is None or _LIBC.timerfd_settime(
-                self._fd, _TFD_TIMER_ABSTIME, ctypes.byref(spec), None
-            ):
-                raise OSError(ctypes.get_errno(), "timerfd_settime failed")
+            self._arm()
             self._loop.add_reader(self._fd, self._on_readable)
         else:
             self._task = self._loop.create_task(self._sleep_loop())
@@ -90,20 +86,53 @@ class Ticker:
         self._fire(int(expirations) - 1)
 
     async def _sleep_loop(self) -> None:
-        """The portable fallback: sleep to each absolute deadline."""
+        """The portable fallback: sleep to each absolute deadline (looked up again on waking,
+        since shift and fire_early move it)."""
         while True:
-            deadline = self._start + self._index * self.period_s
-            await asyncio.sleep(max(0.0, deadline - time.monotonic()))
-            self._fire(int((time.monotonic() - deadline) // self.period_s))
+            late = time.monotonic() - self.next_deadline
+            if late < 0.0:
+                await asyncio.sleep(-late)
+            else:
+                self._fire(int(late // self.period_s))
 
     def _fire(self, missed: int) -> None:
         """Run one tick for the newest deadline, counting the ones skipped."""
         self._index += missed
         self.missed += missed
-        deadline = self._start + self._index * self.period_s
+        deadline = self.next_deadline
         self._index += 1
         self.ticks += 1
         self._on_tick(time.monotonic(), deadline, missed)
+
+    @property
+    def next_deadline(self) -> float:
+        """The deadline of the next tick (time.monotonic())."""
+        return self._start + self._index * self.period_s
+
+    def fire_early(self) -> None:
+        """Run the next tick now, ahead of its deadline; the timer then waits for the one after."""
+        deadline = self.next_deadline
+        self._index += 1
+        self.ticks += 1
+        if self._fd >= 0:
+            self._arm()
+        self._on_tick(time.monotonic(), deadline, 0)
+
+    def shift(self, seconds: float) -> None:
+        """Move every later deadline by seconds (negative: earlier); the period is unchanged."""
+        if seconds == 0.0:
+            return
+        self._start += seconds
+        if self._fd >= 0:
+            self._arm()
+
+    def _arm(self) -> None:
+        """Arm the timerfd for the next deadline and every period after it."""
+        spec = _Itimerspec(_timespec(self.period_s), _timespec(self.next_deadline))
+        if _LIBC is None or _LIBC.timerfd_settime(
+            self._fd, _TFD_TIMER_ABSTIME, ctypes.byref(spec), None
+        ):
+            raise OSError(ctypes.get_errno(), "timerfd_settime failed")
 
     def close(self) -> None:
         """Stop ticking and release the timer."""
@@ -114,3 +143,12 @@ class Ticker:
         if self._task is not None:
             self._task.cancel()
             self._task = None
+
+
+def every(period_s: float, action: Callable[[float], object]) -> Ticker:
+    """Call action(now) every period_s on absolute deadlines, from now on, until closed."""
+
+    def on_tick(now: float, deadline: float, missed: int) -> None:
+        action(now)
+
+    return Ticker(period_s, on_tick, time.monotonic())

@@ -11,8 +11,6 @@
 # SimFlightController is the sans-I/O part (messages and `now` in, datagrams out);
 # FakeFlightController adds the socket (a MavlinkLink) and the two timers.
 
-import asyncio
-import contextlib
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -30,7 +28,8 @@ from protocol.mavlink import (
     actuator_values,
 )
 from teleopd.geometry import Array, enu_ned, is_unit_quat, quat_ned_frd_to_enu_flu
-from teleopd.links.mavlink import MavlinkLink, every, open_link
+from teleopd.links.mavlink import MavlinkLink, open_link
+from teleopd.links.ticker import Ticker, every
 
 AttitudeSource = Callable[[], tuple[ArrayLike, ArrayLike]]
 OnSetpoint = Callable[[Array, Array, float], None]
@@ -133,12 +132,10 @@ class SimFlightController:
 class FakeFlightController:
     """SimFlightController on a UDP socket, with its heartbeat and attitude timers."""
 
-    def __init__(
-        self, sim: SimFlightController, link: MavlinkLink, tasks: list[asyncio.Task[None]]
-    ) -> None:
+    def __init__(self, sim: SimFlightController, link: MavlinkLink, tickers: list[Ticker]) -> None:
         self.sim = sim
         self.link = link
-        self._tasks = tasks
+        self._tickers = tickers
 
     @classmethod
     async def start(
@@ -176,19 +173,14 @@ class FakeFlightController:
                 link.send(reply)
 
         link = await open_link(url, codec, on_messages)
-        tasks = [
-            asyncio.create_task(every(heartbeat_interval_s, lambda t: link.send(sim.heartbeat(t)))),
-            asyncio.create_task(
-                every(1.0 / attitude_rate_hz, lambda t: link.send(sim.attitude(t)))
-            ),
+        tickers = [
+            every(heartbeat_interval_s, lambda t: link.send(sim.heartbeat(t))),
+            every(1.0 / attitude_rate_hz, lambda t: link.send(sim.attitude(t))),
         ]
-        return cls(sim, link, tasks)
+        return cls(sim, link, tickers)
 
     async def close(self) -> None:
         """Stop the timers and close the socket."""
-        for task in self._tasks:
-            task.cancel()
-        for task in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        for ticker in self._tickers:
+            ticker.close()
         self.link.close()

@@ -5,15 +5,13 @@ value evenly over that finger's slider indices, so teleopd's decoder sums back t
 `teleopd.gestures.flexion_showing` gives five values that show a named gesture.
 """
 
-import asyncio
-import contextlib
 from collections.abc import Callable, Sequence
 from typing import Final
 
 from protocol.handengine import encode_flexion
 from teleopd.config import GloveConfig
 from teleopd.links.glove import finger_map
-from teleopd.links.mavlink import every
+from teleopd.links.ticker import every
 from teleopd.links.udp import Address, UdpEndpoint, bound_socket, open_endpoint
 
 FlexionSource = Callable[[float], Sequence[float]]
@@ -38,7 +36,7 @@ class FakeHandEngine:
         self._flexion = flexion
         self._finger_map = finger_map(glove)
         self._address = glove.address
-        self._task = asyncio.create_task(every(1.0 / rate_hz, self._send))
+        self._ticker = every(1.0 / rate_hz, self._send)
 
     @classmethod
     async def start(
@@ -61,7 +59,5 @@ class FakeHandEngine:
 
     async def close(self) -> None:
         """Stop sending and close the socket."""
-        self._task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await self._task
+        self._ticker.close()
         self.endpoint.close()

@@ -21,7 +21,6 @@ What it does, as a Motive would:
 """
 
 import asyncio
-import contextlib
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping
@@ -46,7 +45,7 @@ from protocol.natnet import (
     encode,
 )
 from teleopd.geometry import world_to_motive
-from teleopd.links.mavlink import every
+from teleopd.links.ticker import every
 from teleopd.links.udp import Address, UdpEndpoint, bound_socket, multicast_sender, open_endpoint
 
 Pose = tuple[ArrayLike, ArrayLike, bool]
@@ -193,7 +192,7 @@ class FakeMotive:
         self.endpoint = endpoint
         self._poses = poses
         self._loop = asyncio.get_running_loop()
-        self._task = asyncio.create_task(every(1.0 / rate_hz, self._stream))
+        self._ticker = every(1.0 / rate_hz, self._stream)
 
     @classmethod
     async def start(
@@ -259,7 +258,5 @@ class FakeMotive:
 
     async def close(self) -> None:
         """Stop streaming and close the socket."""
-        self._task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await self._task
+        self._ticker.close()
         self.endpoint.close()

@@ -67,6 +67,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--natnet", choices=["3.0", "4.1"], default="4.1", help="NatNet version Motive streams"
     )
     parser.add_argument(
+        "--mocap-hz",
+        type=float,
+        default=MOCAP_RATE_HZ,
+        metavar="HZ",
+        help=f"Motive's frame rate (default {MOCAP_RATE_HZ:.0f}; a multiple of the control rate, "
+        "e.g. 200, lets the control tick phase-lock to the frames)",
+    )
+    parser.add_argument(
         "--out", type=Path, default=Path("runs"), metavar="DIR", help="where the run folder goes"
     )
     parser.add_argument(
@@ -95,7 +103,15 @@ def run(args: argparse.Namespace) -> int:
     version = (4, 1) if args.natnet == "4.1" else (3, 0)
     duration = scenario.duration_s if args.duration is None else args.duration
     summary = asyncio.run(
-        simulate(config, scenario, folder, duration, version, start_daemon=not args.no_daemon)
+        simulate(
+            config,
+            scenario,
+            folder,
+            duration,
+            version,
+            start_daemon=not args.no_daemon,
+            mocap_rate_hz=args.mocap_hz,
+        )
     )
     print_summary(summary, folder)
     print(sim_figures(folder / FLIGHT_LOGS, folder / "figures"))

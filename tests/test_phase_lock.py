@@ -1,0 +1,89 @@
+"""The control tick's phase lock to the mocap frames (sans-I/O: arrival times are made up)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from teleopd.phase_lock import INTERVALS_KEPT, PhaseLock
+
+CONTROL_S = 0.01
+TIMEOUT_S = 0.001
+STEP_S = 0.0001
+
+
+def _fly(
+    frame_hz: float, ticks: int, phase_s: float, noise_s: float = 0.0, seed: int = 0
+) -> tuple[PhaseLock, list[float]]:
+    """Frames at frame_hz starting at phase_s; ticks on 10 ms deadlines, shifted as told.
+    Returns the lock and, per tick, how long before its deadline the newest frame came."""
+    rng = np.random.default_rng(seed)
+    lock = PhaseLock(CONTROL_S, TIMEOUT_S, STEP_S)
+    frame = 1.0 / frame_hz
+    arrivals = phase_s + frame * np.arange(int(ticks * CONTROL_S * frame_hz) + 2)
+    arrivals += rng.uniform(0.0, noise_s, arrivals.size)
+    deadline, k, leads = CONTROL_S, 0, []
+    for _ in range(ticks):
+        while k < arrivals.size and arrivals[k] <= deadline:
+            lock.on_frame(float(arrivals[k]))
+            k += 1
+        leads.append(deadline - float(arrivals[k - 1]))
+        deadline += CONTROL_S + lock.shift(deadline)
+    return lock, leads
+
+
+@pytest.mark.parametrize("frame_hz", [100.0, 200.0, 300.0])
+def test_a_multiple_of_the_control_rate_locks_the_deadline_timeout_after_a_frame(
+    frame_hz: float,
+) -> None:
+    lock, leads = _fly(frame_hz, 400, phase_s=0.0037)
+    assert lock.frame_period_s == pytest.approx(1.0 / frame_hz)
+    assert np.allclose(leads[-50:], TIMEOUT_S, atol=2e-5)
+
+
+def test_each_shift_is_bounded_so_the_tick_interval_barely_changes() -> None:
+    lock = PhaseLock(CONTROL_S, TIMEOUT_S, STEP_S)
+    for k in range(INTERVALS_KEPT + 1):
+        lock.on_frame(k / 200.0)
+    last = INTERVALS_KEPT / 200.0
+    assert lock.shift(last + 0.0022) == pytest.approx(-STEP_S)  # 1.2 ms late: earlier, capped
+    assert lock.shift(last + 0.0044) == pytest.approx(STEP_S)  # nearer the next frame: later
+    assert lock.shift(last + 0.0012) == pytest.approx(-0.25 * 0.0002)  # small: a quarter of it
+    _, leads = _fly(200.0, 400, phase_s=0.0037)
+    assert np.all(np.abs(np.diff(leads)) <= STEP_S + 1e-12)
+
+
+@pytest.mark.parametrize("frame_hz", [120.0, 240.0, 144.0])
+def test_other_rates_do_not_lock_and_never_shift(frame_hz: float) -> None:
+    lock, _ = _fly(frame_hz, 300, phase_s=0.002)
+    assert lock.frame_period_s is None
+    assert lock.shifted_s == 0.0
+    assert lock.mocap_rate_hz == pytest.approx(frame_hz, rel=1e-3)
+    assert not lock.fires(0.0, 0.0005)
+    assert lock.scheduled(1.0) == 1.0
+
+
+def test_noisy_arrivals_still_lock_near_the_timeout() -> None:
+    lock, leads = _fly(200.0, 600, phase_s=0.001, noise_s=0.0004)
+    assert lock.frame_period_s == pytest.approx(0.005)
+    # Arrivals are uniform in [0, 0.4] ms late: the lead averages the timeout.
+    assert abs(float(np.mean(leads[-200:])) - TIMEOUT_S) < 1e-4
+
+
+def test_only_the_frame_a_tick_waits_for_fires_it() -> None:
+    lock, _ = _fly(200.0, 200, phase_s=0.0)
+    deadline = 10.0
+    assert lock.fires(deadline - 0.0004, deadline)  # the frame, a little late
+    assert lock.fires(deadline - 0.0019, deadline)  # early, within twice the timeout
+    assert not lock.fires(deadline - 0.0026, deadline)  # the frame before (half a frame back)
+    assert not lock.fires(deadline + 0.0001, deadline)  # after the deadline: the timer ran
+    assert lock.scheduled(deadline) == pytest.approx(deadline - TIMEOUT_S)
+
+
+def test_dropped_frames_keep_the_period_and_a_stopped_stream_holds_the_phase() -> None:
+    lock = PhaseLock(CONTROL_S, TIMEOUT_S, STEP_S)
+    t = [k / 200.0 for k in range(200) if k % 5 != 3]  # 20 % lost
+    for arrival in t:
+        lock.on_frame(arrival)
+    assert lock.frame_period_s == pytest.approx(0.005)
+    assert lock.shift(t[-1] + 0.5) == 0.0  # nothing for half a second: no phase to follow
