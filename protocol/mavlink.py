@@ -35,6 +35,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from teleopd.geometry import (
     Array,
+    all_finite,
     enu_ned,
     is_unit_quat,
     quat_enu_flu_to_ned_frd,
@@ -134,7 +135,7 @@ def _servo_scale(limits: ActuatorLimits) -> float:
 def _finite(name: str, values: ArrayLike, n: int) -> Array:
     """values as a float array of length n; ValueError if it is another length or not finite."""
     out = np.asarray(values, dtype=float).reshape(-1)
-    if out.shape != (n,) or not np.all(np.isfinite(out)):
+    if out.shape != (n,) or not all_finite(out):
         raise ValueError(f"{name} must be {n} finite numbers, got {np.asarray(values).tolist()}")
     return out
 
@@ -432,7 +433,7 @@ class ImuDecoder:
     ) -> ImuSample | None:
         """Check, convert to ENU/FLU and time-stamp one sample; None (counted) if rejected."""
         values = np.array([*rates_frd, *(q_ned_frd or ())], dtype=float)
-        if not np.all(np.isfinite(values)):
+        if not all_finite(values):
             self.rejections["non_finite"] += 1
             return None
         if np.max(np.abs(values[:3])) > MAX_BODY_RATE_RAD_S:

@@ -54,7 +54,8 @@ class _Samples:
     """A preallocated ring of float samples (no allocation per tick)."""
 
     def __init__(self, capacity: int = STATS_CAPACITY) -> None:
-        self._values = np.zeros(capacity)
+        self._values = np.empty(capacity)
+        self._values.fill(0.0)  # touched now: in RSS from the start, not growing as it fills
         self._count = 0
 
     def add(self, value: float) -> None:
@@ -170,6 +171,11 @@ class Daemon:
         self._mocap = await open_natnet(config.mocap, self._on_mocap)
         self._glove = await open_glove(config.glove, self._on_glove)
         self._telemetry = await open_telemetry(config.telemetry)
+        # Everything built so far (modules, the MPC, the links) lives as long as the daemon: a
+        # full collection scanned those 64k objects in 18 ms, almost two control ticks, each
+        # time the collector ran it mid-flight. Frozen, they are never scanned again.
+        gc.collect()
+        gc.freeze()
         # The other ticks fall between control ticks, so none of them delays one.
         control_s = 1.0 / config.mpc.rate_hz
         now = self._now() + control_s
@@ -181,11 +187,6 @@ class Daemon:
                 config.mavlink.heartbeat_interval_s, self._heartbeat_tick, now + 0.3 * control_s
             ),
         ]
-        # Everything built so far (modules, the MPC, the links) lives as long as the daemon: a
-        # full collection scanned those 64k objects in 18 ms, almost two control ticks, each
-        # time the collector ran it mid-flight. Frozen, they are never scanned again.
-        gc.collect()
-        gc.freeze()
         self.stats.rss_start_mb = rss_mb()
         log.info(
             "running: mocap %s from %s, glove on :%d, mavlink %s (profile %s), control %.0f Hz",

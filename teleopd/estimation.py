@@ -49,6 +49,7 @@ from numpy.typing import NDArray
 from teleopd.config import EstimationConfig
 from teleopd.geometry import (
     IDENTITY_Q,
+    all_finite,
     is_unit_quat,
     norm,
     quat_conj,
@@ -278,12 +279,7 @@ class Estimator:
     def on_mocap(self, t_sample: float, p: Array, q: Array) -> bool:
         """Fuse a mocap pose (world p, body->world q) sampled at t_sample; False unless all used."""
         p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
-        if not (
-            math.isfinite(t_sample)
-            and p.shape == (3,)
-            and np.all(np.isfinite(p))
-            and is_unit_quat(q)
-        ):
+        if not (math.isfinite(t_sample) and p.shape == (3,) and all_finite(p) and is_unit_quat(q)):
             self.stats.invalid += 1
             return False
         if not self._fresh(t_sample, self._t_mocap):
@@ -327,7 +323,7 @@ class Estimator:
         if not (
             math.isfinite(t_sample)
             and omega.shape == (3,)
-            and np.all(np.isfinite(omega))
+            and all_finite(omega)
             and (q is None or is_unit_quat(q))
         ):
             self.stats.invalid += 1

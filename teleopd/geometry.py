@@ -30,6 +30,12 @@ def norm(v: Array) -> float:
     return math.sqrt(float(v @ v))
 
 
+def all_finite(v: ArrayLike) -> bool:
+    """True if every value of a small array is finite (a tenth of np.all(np.isfinite(v))'s time
+    on 4 floats: this runs on every mocap sample and IMU message)."""
+    return all(map(math.isfinite, np.asarray(v, dtype=float).ravel().tolist()))
+
+
 def _floats(v: ArrayLike) -> list[float]:
     """The components as Python floats: unpacking those is 3x faster than unpacking numpy's."""
     return np.asarray(v, dtype=float).tolist()

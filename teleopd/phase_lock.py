@@ -44,6 +44,8 @@ class PhaseLock:
         self._last_arrival: float | None = None
         self.frame_period_s: float | None = None
         """The locked frame period (control period / integer), None while not lockable."""
+        self.mocap_rate_hz: float | None = None
+        """The measured frame rate (a median over INTERVALS_KEPT frames; None before those)."""
         self.shifted_s = 0.0
         """Sum of all shifts returned (how far the phase moved since the start)."""
 
@@ -58,19 +60,14 @@ class PhaseLock:
 
     def _update_period(self) -> None:
         """Re-estimate the frame period; lock only to an integer fraction of the control period."""
-        ratio = self.control_period_s / float(np.median(self._intervals))
+        interval = float(np.median(self._intervals))
+        self.mocap_rate_hz = 1.0 / interval
+        ratio = self.control_period_s / interval
         frames_per_tick = round(ratio)
         if frames_per_tick >= 1 and abs(ratio - frames_per_tick) <= COMMENSURATE_TOLERANCE * ratio:
             self.frame_period_s = self.control_period_s / frames_per_tick
         else:
             self.frame_period_s = None
-
-    @property
-    def mocap_rate_hz(self) -> float | None:
-        """The measured frame rate (None before INTERVALS_KEPT frames)."""
-        if self._count < INTERVALS_KEPT:
-            return None
-        return 1.0 / float(np.median(self._intervals))
 
     def fires(self, arrival: float, deadline: float) -> bool:
         """True if a frame arriving at arrival should run the tick due at deadline at once:

@@ -8,8 +8,9 @@ daemon's solve overran). A :class:`Journal` given to the Pilot hears every input
 (the daemon's flight recorder).
 
 Per control tick:
-- a valid state estimate (mocap within ``estimation.max_extrapolation_s``): the MPC tracks the
-  core's target (profile ``actuator``), or the target is sent as a pose (profile ``pose``);
+- a valid state estimate (mocap that agrees with it within ``estimation.max_extrapolation_s``,
+  see ``teleopd.estimation``): the MPC tracks the core's target (profile ``actuator``), or the
+  target is sent as a pose (profile ``pose``);
 - no valid estimate but a fresh flight-controller attitude (mocap lost): the fallback PD holds
   the attitude level from the IMU alone at hover thrust (fault ``blind_level_hover``; its total
   thrust kept within 0.5 to 1.5 times the weight whatever the rates), since without a position
@@ -32,7 +33,7 @@ from protocol.telemetry import Status
 from teleopd.config import Config
 from teleopd.control.airframe import Array
 from teleopd.control.allocation import PdController
-from teleopd.control.mpc import Mpc, MpcResult
+from teleopd.control.mpc import Mpc
 from teleopd.core import Body, Core, PoseSample, TickResult
 from teleopd.estimation import Estimator, State
 
@@ -250,10 +251,7 @@ class Pilot:
         if self.mpc is None:
             return PoseSetpoint(now, np.array(target_p, dtype=float), np.array(q, dtype=float))
         x = np.concatenate((state.p, state.v, state.q, state.omega, servo))
-        if mpc_overrun:
-            result = _overrun_step(self.mpc, x, target_p, q, now, feedforward)
-        else:
-            result = self.mpc.step(x, target_p, q, now, feedforward)
+        result = self.mpc.step(x, target_p, q, now, feedforward, mpc_overrun)
         return ActuatorSetpoint(
             now, result.thrust, result.servo_cmd, result.fault, result.solve_ms, result.status
         )
@@ -268,18 +266,6 @@ class Pilot:
         zero = np.zeros(3)
         command = self.fallback.level_hover(zero, zero, imu.q, imu.omega, zero)
         return ActuatorSetpoint(now, command.thrust, command.servo, BLIND_LEVEL_HOVER, None)
-
-
-def _overrun_step(
-    mpc: Mpc, x: Array, target_p: Array, target_q: Array, now: float, feedforward: bool
-) -> MpcResult:
-    """One MPC step judged over its time budget: it solves as always, then the fallback flies."""
-    budget = mpc.cfg
-    mpc.cfg = budget.model_copy(update={"time_budget_ms": 0.0})
-    try:
-        return mpc.step(x, target_p, target_q, now, feedforward)
-    finally:
-        mpc.cfg = budget
 
 
 def _setpoint_faults(setpoint: Setpoint | None) -> tuple[str, ...]:

@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from teleopd.config import FINGERS, SafetyConfig
-from teleopd.geometry import IDENTITY_Q, is_unit_quat, quat_normalize
+from teleopd.geometry import IDENTITY_Q, all_finite, is_unit_quat, quat_normalize
 
 Array = NDArray[np.float64]
 Pose = tuple[Array, Array]
@@ -76,9 +76,9 @@ def pose_problem(sample: PoseSample, now: float) -> str | None:
     q = np.asarray(sample.q, dtype=float)
     if p.shape != (3,) or q.shape != (4,):
         return "bad_shape"
-    if not np.all(np.isfinite(p)):
+    if not all_finite(p):
         return "non_finite_position"
-    if not np.all(np.isfinite(q)):
+    if not all_finite(q):
         return "non_finite_quaternion"
     if not is_unit_quat(q):
         return "non_unit_quaternion"

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from teleopd import geometry as g
 
@@ -119,3 +121,14 @@ def test_attitude_round_trip_and_rates() -> None:
 def test_euler_at_gimbal_lock_reports_yaw(pitch_deg: float) -> None:
     q = g.euler_to_quat(0.0, math.radians(pitch_deg), math.radians(40))
     assert np.allclose(g.quat_to_euler(q), [0.0, math.radians(pitch_deg), math.radians(40)])
+
+
+@given(st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=1, max_size=8))
+def test_all_finite_agrees_with_numpy(values: list[float]) -> None:
+    assert g.all_finite(np.array(values)) == bool(np.all(np.isfinite(values)))
+
+
+@given(st.lists(st.floats(-1e150, 1e150), min_size=3, max_size=4))
+def test_norm_is_numpys_bit_for_bit(values: list[float]) -> None:
+    v = np.array(values)
+    assert g.norm(v) == float(np.linalg.norm(v))

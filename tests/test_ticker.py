@@ -34,26 +34,26 @@ async def _collect(period_s: float, count: int, block_s: float = 0.0) -> list[tu
     return [(d - start, m) for d, m in deadlines]
 
 
-@pytest.mark.parametrize("timerfd", [True, False])
-def test_deadlines_are_start_plus_k_periods(monkeypatch: pytest.MonkeyPatch, timerfd: bool) -> None:
-    if not timerfd:
+@pytest.fixture(params=["timerfd", "sleep"])
+def timer(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Each test runs on the timerfd and on the portable asyncio.sleep fallback."""
+    if request.param == "sleep":
         monkeypatch.setattr(ticker_module, "_LIBC", None)
     elif ticker_module._LIBC is None:
         pytest.skip("no timerfd on this system")
+    return str(request.param)
+
+
+@pytest.mark.usefixtures("timer")
+def test_deadlines_are_start_plus_k_periods() -> None:
     ticks = asyncio.run(_collect(0.005, 20))
     for k, (offset, missed) in enumerate(ticks):
         assert offset == pytest.approx(k * 0.005, abs=1e-9)
         assert missed == 0
 
 
-@pytest.mark.parametrize("timerfd", [True, False])
-def test_a_stall_skips_ticks_and_counts_them(
-    monkeypatch: pytest.MonkeyPatch, timerfd: bool
-) -> None:
-    if not timerfd:
-        monkeypatch.setattr(ticker_module, "_LIBC", None)
-    elif ticker_module._LIBC is None:
-        pytest.skip("no timerfd on this system")
+@pytest.mark.usefixtures("timer")
+def test_a_stall_skips_ticks_and_counts_them() -> None:
     ticks = asyncio.run(_collect(0.005, 6, block_s=0.0275))
     # Tick 2 (deadline 10 ms) blocks until 37.5 ms: deadlines 15..35 ms pass unserved.
     offsets = [round(offset / 0.005) for offset, _ in ticks]
@@ -90,14 +90,8 @@ async def _shifted_and_early(period_s: float) -> tuple[list[float], float]:
     return [d - start for d in deadlines], fired_early_at - start
 
 
-@pytest.mark.parametrize("timerfd", [True, False])
-def test_shift_moves_later_deadlines_and_fire_early_serves_the_next_one_once(
-    monkeypatch: pytest.MonkeyPatch, timerfd: bool
-) -> None:
-    if not timerfd:
-        monkeypatch.setattr(ticker_module, "_LIBC", None)
-    elif ticker_module._LIBC is None:
-        pytest.skip("no timerfd on this system")
+@pytest.mark.usefixtures("timer")
+def test_shift_moves_later_deadlines_and_fire_early_serves_the_next_one_once() -> None:
     offsets, early_at = asyncio.run(_shifted_and_early(0.01))
     expected = [0.0] + [k * 0.01 + 0.002 for k in range(1, 6)]
     assert offsets == pytest.approx(expected, abs=1e-9)  # each deadline served exactly once

@@ -22,6 +22,7 @@ import numpy as np
 from teleopd.config import FallbackConfig, RobotConfig
 from teleopd.control.airframe import Airframe, Array
 from teleopd.geometry import (
+    all_finite,
     euler_to_quat,
     quat_conj,
     quat_log,
@@ -76,14 +77,14 @@ class Allocator:
         reach the setpoints that the turning body is about to need.
         """
         af = self.airframe
-        if not (np.all(np.isfinite(force)) and np.all(np.isfinite(torque))):
+        if not (all_finite(force) and all_finite(torque)):
             return Allocation(self._hover_thrust.copy(), np.zeros(4), valid=False, saturated=False)
         self._wrench[:3], self._wrench[3:] = force, torque
         np.matmul(self._pinv, self._wrench, out=self._forces)
         tangential, vertical = self._forces[:4], self._forces[4:]
         raw_thrust = np.hypot(tangential, vertical)
         raw_servo = np.arctan2(tangential, vertical)
-        if force_rate is not None and np.all(np.isfinite(force_rate)):
+        if force_rate is not None and all_finite(force_rate):
             np.matmul(self._pinv[:, :3], force_rate, out=self._rates)
             d_tangential, d_vertical = self._rates[:4], self._rates[4:]
             norm = np.maximum(raw_thrust, 1e-6)  # d/dt of hypot and atan2, safe at zero

@@ -475,10 +475,18 @@ class Mpc:
         self.motion.reset()
 
     def step(
-        self, x: Array, target_p: Array, target_q: Array, now: float, feedforward: bool = True
+        self,
+        x: Array,
+        target_p: Array,
+        target_q: Array,
+        now: float,
+        feedforward: bool = True,
+        overrun: bool = False,
     ) -> MpcResult:
         """Command for measured state x (17) to track target_p (3) world and target_q (4) at now.
 
+        overrun True judges this tick over its time budget whatever the solve took (it solves
+        as always, then the fallback flies): a replay repeats the daemon clock's verdict so.
         feedforward False treats the target as at rest this tick: for targets defined relative
         to the robot itself (Cartesian mode's p_B + Δd·d̂), whose motion is the robot's own, so
         feeding it forward would be positive feedback and run the robot away.
@@ -509,7 +517,7 @@ class Mpc:
                 status = f"solver error {error!r}"
             else:
                 status, iterations = result.info.status, result.info.iter
-                fault = self._judge(result.info.status_val, result.x, start)
+                fault = self._judge(result.info.status_val, result.x, start, overrun)
         else:
             self.observer.skip()
         if fault is None:
@@ -620,10 +628,11 @@ class Mpc:
         self._lin_thrust[:] = thrust
         self._fresh = True
 
-    def _judge(self, status_val: int, sol: Array, start: float) -> str | None:
+    def _judge(self, status_val: int, sol: Array, start: float, overrun: bool) -> str | None:
         """This tick's fault: the solve overran the time budget or did not converge, or None."""
         if (
-            status_val == _TIME_LIMIT
+            overrun
+            or status_val == _TIME_LIMIT
             or (time.perf_counter() - start) * 1e3 > self.cfg.time_budget_ms
         ):
             return "mpc_overrun"
