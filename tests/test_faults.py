@@ -142,6 +142,14 @@ async def _engaged(session: SimSession) -> None:
     await session.telemetry.wait_for(lambda s: s.mode == "operation", timeout_s=15.0)
 
 
+async def _into_the_move(session: SimSession, after_s: float) -> float:
+    """Wait for Operation, then until after_s into the scenario's "move"; the move's start."""
+    await _engaged(session)
+    move_start, _ = session.world.scenario.span("move")
+    await _until(session, move_start + after_s)
+    return move_start
+
+
 def _flying(status: Status) -> bool:
     """Nothing in the status says the robot's state is in doubt."""
     return status.mode != "failsafe" and not {"robot_stale", "no_state"} & set(status.faults)
@@ -163,9 +171,7 @@ async def _degraded_mocap_flight(
         await session.telemetry.wait_for(_robot_seen, timeout_s=10.0)
         proxies["mocap"].set_faults("to_client", faults)
         start = _now(session)
-        await _engaged(session)
-        move_start, _ = session.world.scenario.span("move")
-        await _until(session, move_start)
+        move_start = await _into_the_move(session, 0.0)
         before = session.world.truth().p
         await _until(session, move_start + 4.0)
         moved = session.world.truth().p - before
@@ -250,9 +256,7 @@ def test_hand_occluded_for_2s_freezes_the_target(tmp_path: Path) -> None:
 
     async def run() -> dict[str, Any]:
         async with _flight(config, tmp_path) as (session, _):
-            await _engaged(session)
-            move_start, _ = session.world.scenario.span("move")
-            await _until(session, move_start + 0.5)
+            await _into_the_move(session, 0.5)
             occluded = _now(session)
             session.world.occlude("hand", occluded + 2.0)
             stale, stale_at = await _first(
@@ -301,9 +305,7 @@ def test_robot_lost_goes_failsafe_and_comes_back_idle_at_its_pose(tmp_path: Path
 
     async def run() -> dict[str, Any]:
         async with _flight(config, tmp_path) as (session, _):
-            await _engaged(session)
-            move_start, _ = session.world.scenario.span("move")
-            await _until(session, move_start + 1.0)
+            await _into_the_move(session, 1.0)
             lost = _now(session)
             session.world.occlude("robot", lost + 1.5)
             failsafe, failsafe_at = await _first(session, lambda s: s.mode == "failsafe", 1.0, lost)
@@ -490,9 +492,7 @@ def test_sigkill_mid_flight_restarts_idle_at_the_robots_pose(tmp_path: Path) -> 
 
     async def run() -> dict[str, Any]:
         async with _flight(config, tmp_path) as (session, _):
-            await _engaged(session)
-            move_start, _ = session.world.scenario.span("move")
-            await _until(session, move_start + 1.5)
+            await _into_the_move(session, 1.5)
             old = session.telemetry.statuses[-1]
             killed, killed_clock = _now(session), time.monotonic()
             await session.kill_and_restart()
@@ -542,9 +542,7 @@ def test_daemon_stalled_mid_move_keeps_flying(tmp_path: Path) -> None:
 
     async def run() -> dict[str, Any]:
         async with _flight(config, tmp_path) as (session, _):
-            await _engaged(session)
-            move_start, _ = session.world.scenario.span("move")
-            await _until(session, move_start + 1.0)
+            await _into_the_move(session, 1.0)
             assert session.process is not None
             stalled = _now(session)
             os.kill(session.process.pid, signal.SIGSTOP)

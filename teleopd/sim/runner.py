@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import json
 import logging
 import signal
@@ -25,6 +26,7 @@ import numpy as np
 
 from protocol.telemetry import Status, TelemetryDecodeError, decode
 from teleopd.config import Config, ConfigError, dump_toml, load_config
+from teleopd.links.ticker import every
 from teleopd.links.udp import Address, UdpEndpoint, bound_socket, open_endpoint
 from teleopd.plot import sim_figures
 from teleopd.scenario import Scenario, load_scenario
@@ -40,6 +42,8 @@ WORLD_TELEMETRY: Address = ("127.0.0.1", 9871)
 PROGRESS_EVERY_S = 5.0
 Echo = Callable[[str], None]
 STOP_TIMEOUT_S = 5.0
+GC_FREEZE_INTERVAL_S = 1.0
+"""How often the world moves its surviving objects out of the garbage collector's scans."""
 FLIGHT_LOGS = "flights"
 """The daemon's flight logs go to this folder in the run folder."""
 
@@ -232,6 +236,15 @@ async def sim_session(
     listener = await open_endpoint(
         bound_socket(*world_telemetry), UdpEndpoint(telemetry.on_datagram)
     )
+    # The world plays Motive in real time, but a full garbage collection scans every object the
+    # process holds: in a 30-minute soak the world's trace and telemetry log grew until one
+    # took about 100 ms, and Motive's frames stopped for 98 and 120 ms (robot_stale, failsafe;
+    # a synthetic heap of that size took 52 ms). What is alive now (in a test run, the whole
+    # pytest session) is frozen at once, and what survives is frozen again every second, so a
+    # collection only ever scans the last second's objects.
+    gc.collect()
+    gc.freeze()
+    freezer = every(GC_FREEZE_INTERVAL_S, lambda now: gc.freeze())
     await world.start()
     session = SimSession(world, telemetry, folder, None)
     try:
@@ -245,6 +258,8 @@ async def sim_session(
         await stop_daemon(session.process)
         await world.close()
         listener.close()
+        freezer.close()
+        gc.unfreeze()
 
 
 async def simulate(
