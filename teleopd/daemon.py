@@ -157,8 +157,6 @@ class Daemon:
             if mpc.phase_lock
             else None
         )
-        self._locked_period_s: float | None = None
-        self._lock_reported = False
         self._last_mode = "idle"
         self._link_faults: frozenset[str] = frozenset()
         self._watchdog_s = watchdog_interval_s()
@@ -220,7 +218,8 @@ class Daemon:
         lock = self.phase_lock
         if lock is None or not self._tickers:
             return
-        lock.on_frame(now)
+        if lock.on_frame(now):
+            self._log_lock(lock)
         control = self._tickers[0]
         if lock.fires(now, control.next_deadline):
             control.fire_early()
@@ -269,23 +268,21 @@ class Daemon:
 
     def _follow_mocap_phase(self, lock: PhaseLock, deadline: float) -> None:
         """Shift every ticker by the phase lock's step (the others keep their place between
-        control ticks), and log the lock's state whenever it changes."""
+        control ticks)."""
         step = lock.shift(deadline)
         for ticker in self._tickers:
             ticker.shift(step)
-        rate = lock.mocap_rate_hz
-        if rate is None or (self._lock_reported and lock.frame_period_s == self._locked_period_s):
-            return
-        self._lock_reported = True
-        self._locked_period_s = lock.frame_period_s
+
+    def _log_lock(self, lock: PhaseLock) -> None:
+        """Say whether the control tick follows the frames, at the rate measured."""
         if lock.frame_period_s is None:
             log.info(
                 "control tick free-running: mocap at %.1f Hz is not a multiple of %.0f Hz",
-                rate,
+                lock.mocap_rate_hz,
                 self.config.mpc.rate_hz,
             )
         else:
-            log.info("control tick phase-locked to mocap frames at %.1f Hz", rate)
+            log.info("control tick phase-locked to mocap frames at %.1f Hz", lock.mocap_rate_hz)
 
     def _update_link_faults(self, now: float) -> None:
         """Link health for telemetry: flight-controller heartbeat and the mocap session."""

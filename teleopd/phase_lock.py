@@ -49,17 +49,22 @@ class PhaseLock:
         self.shifted_s = 0.0
         """Sum of all shifts returned (how far the phase moved since the start)."""
 
-    def on_frame(self, arrival: float) -> None:
-        """A robot frame arrived at arrival (the link's receive time)."""
+    def on_frame(self, arrival: float) -> bool:
+        """A robot frame arrived at arrival (the link's receive time); True if it gave the first
+        rate estimate or changed whether (or to what) the tick is locked: worth a log line."""
+        changed = False
         if self._last_arrival is not None and arrival > self._last_arrival:
             self._intervals[self._count % INTERVALS_KEPT] = arrival - self._last_arrival
             self._count += 1
             if self._count % INTERVALS_KEPT == 0:
-                self._update_period()
+                changed = self._update_period()
         self._last_arrival = arrival
+        return changed
 
-    def _update_period(self) -> None:
-        """Re-estimate the frame period; lock only to an integer fraction of the control period."""
+    def _update_period(self) -> bool:
+        """Re-estimate the frame period; lock only to an integer fraction of the control period.
+        True if this is the first estimate or the lock changed."""
+        first, before = self.mocap_rate_hz is None, self.frame_period_s
         interval = float(np.median(self._intervals))
         self.mocap_rate_hz = 1.0 / interval
         ratio = self.control_period_s / interval
@@ -68,6 +73,7 @@ class PhaseLock:
             self.frame_period_s = self.control_period_s / frames_per_tick
         else:
             self.frame_period_s = None
+        return first or self.frame_period_s != before
 
     def fires(self, arrival: float, deadline: float) -> bool:
         """True if a frame arriving at arrival should run the tick due at deadline at once:

@@ -1,9 +1,12 @@
-"""Shared helpers for tests that run the real daemon against the simulated world on loopback."""
+"""Shared helpers for tests that run the real daemon against the simulated world on loopback,
+and for the tests of the scripts/ that do."""
 
 from __future__ import annotations
 
+import importlib.util
 import socket
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 from teleopd.config import Config, parse_config
@@ -32,6 +35,15 @@ def loopback_config(**sections: dict[str, Any]) -> Config:
     for name, values in sections.items():
         data.setdefault(name, {}).update(values)
     return parse_config(data, "<test>")
+
+
+def load_script(name: str) -> ModuleType:
+    """scripts/NAME.py as a module (the scripts are not a package)."""
+    spec = importlib.util.spec_from_file_location(f"{name}_script", ROOT / "scripts" / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def scenario(name: str) -> Scenario:

@@ -9,28 +9,18 @@ decoders without touching the core. The long run is `scripts/flood.py --seconds 
 from __future__ import annotations
 
 import asyncio
-import importlib.util
 import json
 from pathlib import Path
-from types import ModuleType
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.simulated import load_script
+
 SECONDS = 3.0
 RATE = 50_000.0
 
 
-def _load_flood_script() -> ModuleType:
-    """scripts/flood.py as a module."""
-    spec = importlib.util.spec_from_file_location("flood_script", ROOT / "scripts" / "flood.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_a_flood_at_every_input_does_not_disturb_the_flight(tmp_path: Path) -> None:
     """50,000 datagrams/s asked of each of the four floods for 3 s (what is achieved is printed)."""
-    flood = _load_flood_script()
+    flood = load_script("flood")
     report = asyncio.run(flood.fly(tmp_path, SECONDS, RATE, 2, 19, echo=lambda line: None))
     print(json.dumps(report, indent=2))
     assert report["daemon_exit_code"] == 0

@@ -15,12 +15,10 @@ has in the daemon (this file runs a bounded part of it). Here:
 from __future__ import annotations
 
 import asyncio
-import importlib.util
 import random
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import pytest
@@ -37,23 +35,13 @@ from teleopd.links.udp import UdpEndpoint, bound_socket, open_endpoint
 from teleopd.mocap import MocapClient, MocapFrame
 from teleopd.pilot import ActuatorSetpoint, Pilot
 from tests.faultproxy import proxied_session
-from tests.simulated import loopback_config, scenario
+from tests.simulated import load_script, loopback_config, scenario
 
-ROOT = Path(__file__).resolve().parents[1]
 VECTORS = Path(__file__).resolve().parents[2] / "shared" / "vectors" / "natnet-3.0"
 CONFIG = loopback_config()
 
 
-def _load_fuzz_script() -> ModuleType:
-    """scripts/fuzz.py as a module."""
-    spec = importlib.util.spec_from_file_location("fuzz_script", ROOT / "scripts" / "fuzz.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-FUZZ = _load_fuzz_script()
+FUZZ = load_script("fuzz")
 
 
 def test_fuzz_script_bounded_run() -> None:

@@ -122,6 +122,8 @@ class PdController:
         self.gains = gains if gains is not None else FallbackConfig()
         self.airframe = Airframe.from_config(robot)
         self.allocator = Allocator(self.airframe)
+        weight = self.airframe.mass * self.airframe.gravity
+        self._hover = self.allocator.allocate(np.array([0.0, 0.0, weight]), np.zeros(3))
 
     def command(
         self, p: Array, v: Array, q: Array, omega: Array, target_p: Array, target_q: Array
@@ -148,9 +150,8 @@ class PdController:
         lead terms. A blend of two setpoints within the actuator limits is within them too.
         """
         command = self.command(p, v, q, omega, target_p, yaw_only(q))
-        af = self.airframe
+        af, hover = self.airframe, self._hover
         weight = af.mass * af.gravity
-        hover = self.allocator.allocate(np.array([0.0, 0.0, weight]), np.zeros(3))
         low, high = LEVEL_HOVER_THRUST_BAND
         total, base = float(np.sum(command.thrust)), float(np.sum(hover.thrust))
         bound = float(np.clip(total, low * weight, high * weight))

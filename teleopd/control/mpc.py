@@ -69,7 +69,7 @@ from teleopd.control.model import (
     cross3,
     discretize,
 )
-from teleopd.geometry import quat_conj, quat_mul, quat_to_matrix
+from teleopd.geometry import all_finite, quat_conj, quat_mul, quat_to_matrix
 
 Index = NDArray[np.intp]
 NE = ERROR_DIM + 4  # the QP's error state: the model's, then the four rotor thrusts
@@ -528,7 +528,7 @@ class Mpc:
             u = np.clip(plan_u + w[0], self.u_min, self.u_max)
         else:
             u = np.clip(self._fallback(x_bar, target_p, target_q), self.u_min, self.u_max)
-        if not math.isfinite(float(u.sum())):
+        if not all_finite(u):
             u, fault = self.model.hover_input(), "mpc_failed"
         plan = (
             Plan(self.model, x_bar, plan_u, n, z, w)

@@ -240,10 +240,9 @@ async def sim_session(
     # process holds: in a 30-minute soak the world's trace and telemetry log grew until one
     # took about 100 ms, and Motive's frames stopped for 98 and 120 ms (robot_stale, failsafe;
     # a synthetic heap of that size took 52 ms). What is alive now (in a test run, the whole
-    # pytest session) is frozen at once, and what survives is frozen again every second, so a
-    # collection only ever scans the last second's objects.
+    # pytest session) is collected and frozen at once (every's first call), and what survives is
+    # frozen again every second, so a collection only ever scans the last second's objects.
     gc.collect()
-    gc.freeze()
     freezer = every(GC_FREEZE_INTERVAL_S, lambda now: gc.freeze())
     await world.start()
     session = SimSession(world, telemetry, folder, None)
