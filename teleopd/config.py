@@ -295,7 +295,7 @@ class ModesConfig(Section):
     """The interaction modes and the rate their targets are computed at."""
 
     rate_hz: PositiveFloat = 50.0
-    """Mode/target tick (the paper: 50 Hz)."""
+    """Mode/target tick (the paper: 50 Hz); the control tick runs it, so at most mpc.rate_hz."""
     height: Literal["direct", "relative"] = "direct"
     """direct: hand height sets robot altitude (the paper's experiment); relative: full 3-D."""
     engage: EngageConfig = EngageConfig()
@@ -325,6 +325,11 @@ class SafetyConfig(Section):
     """Robot pose older than this: failsafe, holding the last target."""
     level_hover_after_s: PositiveFloat = 0.5
     """Robot pose older than this: failsafe drops to a level hover at the last position."""
+    resume_within_s: NonNegFloat = 0.3
+    """A failsafe that lasted at most this, never reaching the level hover, returns to the mode
+    it left when the robot pose is fresh again (0: never; it always goes to idle)."""
+    resume_max_drift_m: PositiveFloat = 0.15
+    """Robot found farther than this from the failsafe's held target: idle, not the mode left."""
     geofence_margin_m: NonNegFloat = 0.3
     """Robot measured farther than this outside the geofence: robot_outside_geofence, idle."""
     tracking_error_max_m: PositiveFloat = 1.0
@@ -338,6 +343,8 @@ class SafetyConfig(Section):
             raise ValueError("geofence_min_m must be below geofence_max_m on every axis")
         if self.level_hover_after_s <= self.robot_timeout_s:
             raise ValueError("level_hover_after_s must be longer than robot_timeout_s")
+        if self.resume_within_s >= self.level_hover_after_s:
+            raise ValueError("resume_within_s must be shorter than level_hover_after_s")
         return self
 
 
@@ -577,6 +584,14 @@ class Config(Section):
     plant: PlantConfig = PlantConfig()
     estimation: EstimationConfig = EstimationConfig()
     recording: RecordingConfig = RecordingConfig()
+
+    @model_validator(mode="after")
+    def _mode_rate(self) -> Config:
+        # The daemon runs the mode tick in the first control tick at or after each of its
+        # deadlines, so it can be no faster than the control tick.
+        if self.modes.rate_hz > self.mpc.rate_hz:
+            raise ValueError("modes.rate_hz must be at most mpc.rate_hz")
+        return self
 
 
 class ConfigError(Exception):

@@ -25,10 +25,19 @@ Mode machine (the paper's four modes, plus ``idle`` and ``failsafe``):
   limiter smoothing any difference.
 - A stale robot pose enters ``failsafe`` within one tick: hold the last target, then after
   ``safety.level_hover_after_s`` a level hover at the last known robot position. When the robot
-  pose is fresh again the core goes to ``idle`` holding the robot's *current* pose (never back to
-  an old target, which may have been left long ago): the safety filter is re-seeded there, so
-  the target is where the robot is from that tick on (moved into the geofence and out of the
-  keep-out if the robot is found outside the one or inside the other). Any gesture hold restarts.
+  pose is fresh again, a brief dropout is ridden through (as a stale hand is): the core returns
+  to the mode it left (``ModeChanged`` reason ``robot_resumed``) if that mode was not idle, the
+  failsafe lasted at most ``safety.resume_within_s`` (from the tick that entered it to this one;
+  0 disables the ride-through), none of its targets was the level hover, no ``DISENGAGING``
+  fault stood at any of its ticks or stands now, and the robot is found within
+  ``safety.resume_max_drift_m`` of the target held. The mode then carries on from its own state
+  (Operation from its t0, Spherical with its r, Locking its locked pose, Cartesian its state)
+  and the safety filter is not re-seeded: the rate limiter goes on from the held target. Else
+  (reason ``robot_recovered``) the core goes to ``idle`` holding the robot's *current* pose
+  (never back to an old target, which may have been left long ago): the safety filter is
+  re-seeded there, so the target is where the robot is from that tick on (moved into the
+  geofence and out of the keep-out if the robot is found outside the one or inside the other).
+  Either way any gesture hold restarts.
 - Disengaging faults (``DISENGAGING``), each checked every tick: ``fc_heartbeat_lost`` (a link
   fault: the flight controller is not heard), ``robot_outside_geofence`` and
   ``tracking_diverged`` (see :class:`teleopd.safety.RobotWatch`). While one stands a mode is
@@ -43,11 +52,11 @@ Mode machine (the paper's four modes, plus ``idle`` and ``failsafe``):
 
 Every target goes through :class:`teleopd.safety.SafetyFilter`, whose rate limiter carries across
 mode changes, so the first target of every mode is within one tick's motion of the last one; the
-two re-seeds above are the only jumps. The keep-out is centred on the last good hand position,
-also while the hand is stale (the operator is presumably still there). Samples with non-finite
-values, non-unit quaternions or times after ``now`` are rejected at the door (``rejected`` counts
-them by reason; ``bad_pose`` or ``bad_glove`` is raised for the next tick) and never used;
-out-of-order samples are dropped.
+two re-seeds above are the only jumps (a failsafe ridden through is not one). The keep-out is
+centred on the last good hand position, also while the hand is stale (the operator is presumably
+still there). Samples with non-finite values, non-unit quaternions or times after ``now`` are
+rejected at the door (``rejected`` counts them by reason; ``bad_pose`` or ``bad_glove`` is raised
+for the next tick) and never used; out-of-order samples are dropped.
 """
 
 from __future__ import annotations
@@ -157,8 +166,9 @@ _MODE_OF_GESTURE = {
 
 @dataclass(frozen=True, slots=True)
 class ModeChanged:
-    """The mode changed; reason: "gesture", "robot_stale", "robot_recovered" or a DISENGAGING
-    fault."""
+    """The mode changed; reason: "gesture", "robot_stale", "robot_resumed" (a brief failsafe
+    ridden through, back to the mode it left), "robot_recovered" (out of failsafe to idle) or a
+    DISENGAGING fault."""
 
     t: float
     from_mode: str
@@ -274,6 +284,8 @@ class Core:
         self._alignment = Alignment(config.modes.engage)
         self._align_every_entry = config.modes.engage.align_every_entry
         self._failsafe = Failsafe(safety)
+        self._resume = IDLE  # the mode a brief failsafe may return to
+        self._failsafe_t = 0.0  # when the failsafe was entered
         self._filter = SafetyFilter(safety, config.modes.rate_hz)
         self._watch = RobotWatch(safety)
         self._mode = IDLE
@@ -382,17 +394,29 @@ class Core:
         faults: set[str],
         events: list[Event],
     ) -> None:
-        """Failsafe on a stale robot, idle when it is back or a disengaging fault stands (holding
-        the robot's pose), else act on a completed hold."""
+        """Failsafe on a stale robot; when it is back the mode left after a brief failsafe, else
+        idle holding the robot's pose (also when a disengaging fault stands); else act on a
+        completed hold."""
         was_blocked = self._blocking is not None
         self._blocking = next((fault for fault in DISENGAGING if fault in faults), None)
         if ROBOT not in fresh:
             if self._mode != FAILSAFE:
                 self._failsafe.enter(self._filter.last, robot)
+                self._resume, self._failsafe_t = self._mode, now
                 self._change(FAILSAFE, now, "robot_stale", events)
+            if self._blocking is not None:
+                self._resume = IDLE  # a disengaging fault leaves every mode
         elif self._mode == FAILSAFE:
-            self._hold_here(inputs, now)
-            self._change(IDLE, now, "robot_recovered", events)
+            lasted_s = now - self._failsafe_t
+            if (
+                self._resume != IDLE
+                and self._blocking is None
+                and self._failsafe.brief(lasted_s, robot.p)
+            ):
+                self._change(self._resume, now, "robot_resumed", events)
+            else:
+                self._hold_here(inputs, now)
+                self._change(IDLE, now, "robot_recovered", events)
             self._tracker.reset(now)
         elif TRACKING_DIVERGED in faults - self._faults:
             self._hold_here(inputs, now)

@@ -1,9 +1,15 @@
 """`teleopd run`: the links, the pilot and the ticks on one uvloop event loop.
 
 Inputs take latest-value semantics: each datagram updates the pilot at once and nothing queues.
-The mode tick (``modes.rate_hz``) and the control tick (``mpc.rate_hz``) run on absolute
-deadlines (``links.ticker``); when Motive's frame rate is a multiple of the control rate the
-control tick phase-locks to the robot's frames and runs as each is read (``teleopd.phase_lock``).
+The control tick (``mpc.rate_hz``) runs on absolute deadlines (``links.ticker``); when Motive's
+frame rate is a multiple of the control rate it phase-locks to the robot's frames and runs as
+each is read (``teleopd.phase_lock``). Each control tick sends its setpoint first, then runs the
+mode tick when one of its absolute deadlines (``modes.rate_hz``) has come, then builds the next
+control tick's MPC problem from the state predicted for then (``Pilot.prepare_control``): a
+frame's path to its setpoint is the estimator, one solve and the send, and the build runs in
+the same wake-up, on warm caches, with the target the next tick will have. (As its own timer
+3 ms ahead of the tick the build cost 0.5 ms instead of 0.2 ms, cold, on this project's 2-core
+VM.)
 Every control tick that has a setpoint sends one MAVLink message set; telemetry goes out at
 ``telemetry.rate_hz``; HEARTBEAT at ``mavlink.heartbeat_interval_s``.
 Under systemd (``NOTIFY_SOCKET``) it reports READY once the links are open, STATUS on mode
@@ -20,6 +26,7 @@ import asyncio
 import gc
 import json
 import logging
+import math
 import resource
 import signal
 import time
@@ -45,6 +52,9 @@ from teleopd.pilot import ActuatorSetpoint, Pilot, Setpoint
 from teleopd.recording import FlightRecorder, RecordJournal, event_record
 
 log = logging.getLogger("teleopd")
+
+MODE_DUE_SLACK_S = 1e-6
+"""A control deadline this close before the mode tick's counts as reaching it (float sums)."""
 
 STATS_CAPACITY = 200_000
 """Latency and jitter samples kept for the stats file (33 minutes at 100 Hz), allocated once."""
@@ -91,6 +101,7 @@ class DaemonStats:
     compute: _Samples = field(default_factory=_Samples)
     jitter: _Samples = field(default_factory=_Samples)
     setpoints: int = 0
+    prepared: int = 0  # setpoints whose MPC problem was built before the tick
     control_ticks: int = 0
     started: float = field(default_factory=time.monotonic)
     cpu_started: float = field(default_factory=time.process_time)
@@ -104,6 +115,7 @@ class DaemonStats:
             **self.compute.percentiles_ms("compute"),
             **self.jitter.percentiles_ms("jitter"),
             "setpoints": float(self.setpoints),
+            "prepared_setpoints": float(self.prepared),
             "setpoint_hz": self.setpoints / elapsed,
             "control_ticks": float(self.control_ticks),
             "missed_ticks": float(missed),
@@ -161,6 +173,8 @@ class Daemon:
         self._link_faults: frozenset[str] = frozenset()
         self._watchdog_s = watchdog_interval_s()
         self._watchdog_at = 0.0
+        self._mode_period_s = 1.0 / config.modes.rate_hz
+        self._mode_due = 0.0  # the mode tick's next deadline (on the control tick's clock)
 
     async def start(self) -> None:
         """Open every link, start the tickers and tell systemd we are ready."""
@@ -177,10 +191,10 @@ class Daemon:
         # The other ticks fall between control ticks, so none of them delays one.
         control_s = 1.0 / config.mpc.rate_hz
         now = self._now() + control_s
+        self._mode_due = now
         self._tickers = [
             Ticker(control_s, self._control_tick, now),
-            Ticker(1.0 / config.modes.rate_hz, self._mode_tick, now + 0.5 * control_s),
-            Ticker(1.0 / config.telemetry.rate_hz, self._telemetry_tick, now + 0.7 * control_s),
+            Ticker(1.0 / config.telemetry.rate_hz, self._telemetry_tick, now + 0.5 * control_s),
             Ticker(
                 config.mavlink.heartbeat_interval_s, self._heartbeat_tick, now + 0.3 * control_s
             ),
@@ -236,7 +250,7 @@ class Daemon:
             if sample is not None:
                 self.pilot.on_imu(sample)
 
-    def _mode_tick(self, now: float, deadline: float, missed: int) -> None:
+    def _mode_tick(self, now: float) -> None:
         """The mode machine, and a log line per event."""
         result = self.pilot.mode_tick(now)
         for event in result.events:
@@ -247,24 +261,34 @@ class Daemon:
             self.notifier.notify(STATUS=result.mode)
 
     def _control_tick(self, now: float, deadline: float, missed: int) -> None:
-        """One setpoint out; stats; the systemd watchdog."""
+        """One setpoint out; then the link faults, the mode tick when due, the phase lock, the
+        next tick's preparation; stats; the systemd watchdog."""
         self.stats.control_ticks += 1
-        scheduled = deadline if self.phase_lock is None else self.phase_lock.scheduled(deadline)
+        lock = self.phase_lock
+        scheduled = deadline if lock is None else lock.scheduled(deadline)
         self.stats.jitter.add(abs(now - scheduled))
-        self._update_link_faults(now)
         setpoint = self.pilot.control_tick(now)
         if setpoint is not None and self._send(setpoint):
             sent = self._now()
             self.stats.setpoints += 1
+            self.stats.prepared += isinstance(setpoint, ActuatorSetpoint) and setpoint.mpc_prepared
             self.stats.compute.add(sent - now)
             if self._mocap_arrival is not None:
                 self.stats.latency.add(sent - self._mocap_arrival)
                 self._mocap_arrival = None
+        self._update_link_faults(now)  # the setpoint does not read them; the mode tick does
+        late = deadline - self._mode_due + MODE_DUE_SLACK_S
+        if late >= 0.0:
+            self._mode_tick(now)
+            self._mode_due += self._mode_period_s * (1 + math.floor(late / self._mode_period_s))
+        if lock is not None:
+            self._follow_mocap_phase(lock, deadline)
+        control = self._tickers[0]
+        ahead = control.next_deadline
+        self.pilot.prepare_control(self._now(), ahead if lock is None else lock.scheduled(ahead))
         if self._watchdog_s is not None and now >= self._watchdog_at:
             self._watchdog_at = now + self._watchdog_s
             self.notifier.notify(WATCHDOG=1)
-        if self.phase_lock is not None:
-            self._follow_mocap_phase(self.phase_lock, deadline)
 
     def _follow_mocap_phase(self, lock: PhaseLock, deadline: float) -> None:
         """Shift every ticker by the phase lock's step (the others keep their place between
@@ -272,6 +296,7 @@ class Daemon:
         step = lock.shift(deadline)
         for ticker in self._tickers:
             ticker.shift(step)
+        self._mode_due += step
 
     def _log_lock(self, lock: PhaseLock) -> None:
         """Say whether the control tick follows the frames, at the rate measured."""

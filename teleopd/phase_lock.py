@@ -24,7 +24,14 @@ import math
 import numpy as np
 
 INTERVALS_KEPT = 32
-"""Frame intervals kept for the frame-period estimate (a median: robust to drops and bursts)."""
+"""Frame intervals kept for the frame-period estimate."""
+TYPICAL_WITHIN = 0.5
+"""Intervals within this fraction of the median are averaged for the frame period; a drop (a
+double interval) or a burst after a stall (near-zero ones) is left out. The median alone
+flapped: a frame read late behind other work makes one interval long and the next short (at
+200 Hz in the simulated world they cluster at 4.6 and 5.4 ms), and the median of 32 left
+COMMENSURATE_TOLERANCE in 5 of 183 windows of a 30 s run, unlocking the tick each time; this
+mean, in none of them."""
 COMMENSURATE_TOLERANCE = 0.02
 """Control period / frame period within this of an integer counts as a multiple (2 %)."""
 LOOP_GAIN = 0.25
@@ -45,7 +52,8 @@ class PhaseLock:
         self.frame_period_s: float | None = None
         """The locked frame period (control period / integer), None while not lockable."""
         self.mocap_rate_hz: float | None = None
-        """The measured frame rate (a median over INTERVALS_KEPT frames; None before those)."""
+        """The measured frame rate (over INTERVALS_KEPT frames, see TYPICAL_WITHIN; None before
+        those)."""
         self.shifted_s = 0.0
         """Sum of all shifts returned (how far the phase moved since the start)."""
 
@@ -65,7 +73,10 @@ class PhaseLock:
         """Re-estimate the frame period; lock only to an integer fraction of the control period.
         True if this is the first estimate or the lock changed."""
         first, before = self.mocap_rate_hz is None, self.frame_period_s
-        interval = float(np.median(self._intervals))
+        intervals = self._intervals
+        median = float(np.median(intervals))
+        typical = intervals[np.abs(intervals - median) <= TYPICAL_WITHIN * median]
+        interval = float(typical.mean())
         self.mocap_rate_hz = 1.0 / interval
         ratio = self.control_period_s / interval
         frames_per_tick = round(ratio)

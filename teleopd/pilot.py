@@ -53,6 +53,7 @@ class ActuatorSetpoint:
     fault: str | None
     mpc_ms: float | None
     mpc_status: str | None = None  # OSQP's status text (None: the MPC did not run)
+    mpc_prepared: bool = False  # the MPC's problem was built before the tick (prepare_control)
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,6 +89,9 @@ class Journal(Protocol):
     def control(self, now: float, setpoint: Setpoint | None, hold: bool) -> None:
         """A control tick's setpoint (hold: the shutdown hold setpoint)."""
 
+    def prepare(self, now: float, at: float) -> None:
+        """The next control tick, expected at at, was prepared at now."""
+
 
 class ServoModel:
     """The servo angles the MPC needs as state: the commands through their first-order lag."""
@@ -101,11 +105,17 @@ class ServoModel:
 
     def advance(self, now: float) -> Array:
         """The angles at now, given that the last command has been applied since the last call."""
-        if self._t is not None and now > self._t:
-            blend = 1.0 - math.exp(-(now - self._t) / self._tau)
-            self.angles += blend * (self._command - self.angles)
+        self.angles = self.angles_at(now)
         self._t = now
         return self.angles
+
+    def angles_at(self, at: float) -> Array:
+        """The angles at at (a new array) without advancing the model."""
+        if self._t is None or at <= self._t:
+            return self.angles.copy()
+        blend = 1.0 - math.exp(-(at - self._t) / self._tau)
+        angles: Array = self.angles + blend * (self._command - self.angles)
+        return angles
 
     def command(self, servo: Array) -> None:
         """Remember the command just sent."""
@@ -185,10 +195,8 @@ class Pilot:
         tick = self.last_tick
         setpoint: Setpoint | None
         if state.valid and tick is not None and tick.target_p is not None:
-            # Cartesian targets are the robot's own position plus a step: never fed forward.
-            feedforward = tick.mode != "cartesian"
             setpoint = self._track(
-                now, state, servo, tick.target_p, tick.target_q, mpc_overrun, feedforward
+                now, state, servo, tick.target_p, tick.target_q, mpc_overrun, _feedforward(tick)
             )
         elif self._imu is not None and now - self._imu.t <= IMU_FRESH_S:
             setpoint = self._blind_level_hover(now)
@@ -201,6 +209,21 @@ class Pilot:
         if self.journal is not None:
             self.journal.control(now, setpoint, hold=False)
         return setpoint
+
+    def prepare_control(self, now: float, at: float) -> None:
+        """Build the MPC's problem for the control tick expected at at, from the state the
+        estimator predicts for then (between ticks, so the tick itself only adds the
+        measurement and solves; see teleopd.control.mpc)."""
+        if self.journal is not None:
+            self.journal.prepare(now, at)
+        tick = self.last_tick
+        if self.mpc is None or tick is None or tick.target_p is None:
+            return
+        state = self.estimator.predict(at)
+        if state.valid:
+            q = state.q if tick.target_q is None else tick.target_q
+            x = _mpc_state(state, self.servos.angles_at(at))
+            self.mpc.prepare(x, tick.target_p, q, at, _feedforward(tick))
 
     def hold_setpoint(self, now: float, mpc_overrun: bool = False) -> Setpoint | None:
         """A setpoint that holds the estimated pose (sent last on shutdown)."""
@@ -250,10 +273,15 @@ class Pilot:
         q = state.q if target_q is None else target_q
         if self.mpc is None:
             return PoseSetpoint(now, np.array(target_p, dtype=float), np.array(q, dtype=float))
-        x = np.concatenate((state.p, state.v, state.q, state.omega, servo))
-        result = self.mpc.step(x, target_p, q, now, feedforward, mpc_overrun)
+        result = self.mpc.step(_mpc_state(state, servo), target_p, q, now, feedforward, mpc_overrun)
         return ActuatorSetpoint(
-            now, result.thrust, result.servo_cmd, result.fault, result.solve_ms, result.status
+            now,
+            result.thrust,
+            result.servo_cmd,
+            result.fault,
+            result.solve_ms,
+            result.status,
+            result.prepared,
         )
 
     def _blind_level_hover(self, now: float) -> Setpoint | None:
@@ -266,6 +294,17 @@ class Pilot:
         zero = np.zeros(3)
         command = self.fallback.level_hover(zero, zero, imu.q, imu.omega, zero)
         return ActuatorSetpoint(now, command.thrust, command.servo, BLIND_LEVEL_HOVER, None)
+
+
+def _feedforward(tick: TickResult) -> bool:
+    """Whether the MPC feeds the target's motion forward: Cartesian targets are the robot's own
+    position plus a step, so never there."""
+    return tick.mode != "cartesian"
+
+
+def _mpc_state(state: State, servo: Array) -> Array:
+    """The MPC's state (17): the estimate and the servo angles."""
+    return np.concatenate((state.p, state.v, state.q, state.omega, servo))
 
 
 def _setpoint_faults(setpoint: Setpoint | None) -> tuple[str, ...]:

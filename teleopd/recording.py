@@ -1,10 +1,10 @@
 """Flight recording: every input the Pilot is fed and every decision it makes, to msgpack logs.
 
-Format (schema 1): a log file is a stream of msgpack maps, one per record, each with a ``kind``
-tag as its *last* entry. The first record of every file is a ``header`` (schema version, a
-digest of the code, the session id and part number, the wall-clock and monotonic start times,
-the whole config as a map); then, in the order the Pilot saw them (all times on the daemon's
-monotonic clock):
+Format (schema 2; schema 1, the same without ``prepare`` records, is read too): a log file is
+a stream of msgpack maps, one per record, each with a ``kind`` tag as its *last* entry. The
+first record of every file is a ``header`` (schema version, a digest of the code, the session
+id and part number, the wall-clock and monotonic start times, the whole config as a map);
+then, in the order the Pilot saw them (all times on the daemon's monotonic clock):
 
 - ``mocap``: ``now`` (when fed) and ``bodies`` {name: [sample t, valid, [x, y, z], [w, x, y, z]]};
 - ``glove``: ``now`` and ``flexion`` (five values, thumb to little finger);
@@ -15,6 +15,8 @@ monotonic clock):
 - ``control`` (a control tick) and ``hold`` (the shutdown hold): ``now`` and the setpoint:
   ``thrust``, ``servo``, ``fault``, ``mpc_ms`` and, with a fault, ``mpc_status`` (OSQP's
   status text; actuator profile), or ``p``, ``q`` (pose profile), or neither (no setpoint);
+- ``prepare``: ``now`` and ``at``: the next control tick, expected at ``at``, was prepared
+  (``Pilot.prepare_control``; schema 2 on);
 - ``event``: ``now``, ``source`` and ``text`` of a link event (e.g. Motive's version changed);
 - ``end``: written on a clean stop, with the ``records`` kept and ``dropped``.
 
@@ -61,10 +63,24 @@ from teleopd.pilot import ActuatorSetpoint, PoseSetpoint, Setpoint
 
 log = logging.getLogger("teleopd.recording")
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_SCHEMAS = (1, 2)
+"""Schema 1 logs lack the prepare records; a replay of one builds every tick's QP at the tick."""
 Record = dict[str, Any]
 KINDS = frozenset(
-    {"header", "mocap", "glove", "imu", "link_faults", "tick", "control", "hold", "event", "end"}
+    {
+        "header",
+        "mocap",
+        "glove",
+        "imu",
+        "link_faults",
+        "tick",
+        "control",
+        "hold",
+        "prepare",
+        "event",
+        "end",
+    }
 )
 MIB = 2**20
 MAX_PENDING_BYTES = 32 * MIB
@@ -213,6 +229,10 @@ class RecordJournal:
     def control(self, now: float, setpoint: Setpoint | None, hold: bool) -> None:
         """Record a setpoint."""
         self.sink(control_record(now, setpoint, hold))
+
+    def prepare(self, now: float, at: float) -> None:
+        """Record a control tick's preparation."""
+        self.sink({"now": now, "at": at, "kind": "prepare"})
 
 
 def _plain(value: object) -> object:
@@ -593,8 +613,9 @@ def read_log(path: Path) -> LogFile:
     if not records or records[0]["kind"] != "header":
         raise NotAFlightLog(f"{path}: not a flight log (no header record)")
     header = records[0]
-    if header.get("schema") != SCHEMA_VERSION:
-        raise NotAFlightLog(f"{path}: schema {header.get('schema')}, this reads {SCHEMA_VERSION}")
+    if header.get("schema") not in READABLE_SCHEMAS:
+        readable = " and ".join(map(str, READABLE_SCHEMAS))
+        raise NotAFlightLog(f"{path}: schema {header.get('schema')}, this reads {readable}")
     return LogFile(path, header, records[1:], reader.unread_bytes)
 
 

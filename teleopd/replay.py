@@ -164,6 +164,8 @@ def replay(session: Session, config: Config) -> list[Record]:
             pilot.control_tick(record["now"], record.get("fault") == MPC_OVERRUN)
         elif kind == "hold":
             pilot.hold_setpoint(record["now"], record.get("fault") == MPC_OVERRUN)
+        elif kind == "prepare":
+            pilot.prepare_control(record["now"], record["at"])
     return out
 
 

@@ -9,7 +9,8 @@ Guarantees of :class:`SafetyFilter` (each one a property test), for any inputs w
    one period of ``modes.rate_hz``: no input can make the target jump, including mode changes and
    failsafe (the limiter's memory carries across them). The one exception is a re-seed
    (:meth:`SafetyFilter.start`), which the core does only at the robot's measured pose: when it
-   is found again after a failsafe and when tracking diverged. The target then jumps to where the
+   is found again after a failsafe that is not ridden through (a brief one that returns to the
+   mode it left is not a re-seed) and when tracking diverged. The target then jumps to where the
    robot *is*, which asks for no motion, where carrying the old target over would pull the robot
    back to where it was lost or keep it chasing a target it cannot reach;
 3. the target never *enters* the operator keep-out (a vertical cylinder of radius
@@ -154,26 +155,43 @@ class Failsafe:
     After ``level_hover_after_s`` without a robot pose the target becomes the last known robot
     position with the level attitude nearest its last known attitude (yaw kept, roll = pitch = 0),
     as the authors' controller does. The rate limiter still applies, so the change is smooth.
+    A brief failsafe may be ridden through (:meth:`brief`): the mode it left then carries on.
     """
 
     def __init__(self, safety: SafetyConfig) -> None:
-        """Keep the delay before the level hover."""
+        """Keep the delay before the level hover and the limits of a ride-through."""
         self._after_s = safety.level_hover_after_s
+        self._resume_s = safety.resume_within_s
+        self._drift_m = safety.resume_max_drift_m
         self._hold: Pose = (np.zeros(3), IDENTITY_Q.copy())
         self._level: Pose = self._hold
         self._robot_t = 0.0
+        self._levelled = False
 
     def enter(self, hold: Pose, robot: PoseSample) -> None:
         """Start holding ``hold``; ``robot`` is the last good robot pose."""
         self._hold = (hold[0].copy(), hold[1].copy())
         self._level = (robot.p.copy(), level_attitude(robot.q))
         self._robot_t = robot.t
+        self._levelled = False
 
     def target(self, now: float) -> tuple[Array, Array, bool]:
         """The target for this tick, and whether it is the level hover."""
         level = now - self._robot_t > self._after_s + TIME_EPS_S
+        self._levelled |= level
         p, q = self._level if level else self._hold
         return p.copy(), q.copy(), level
+
+    def brief(self, lasted_s: float, robot_p: Array) -> bool:
+        """Whether the mode left may carry on: the failsafe lasted at most ``resume_within_s``
+        (lasted_s, from entering it; 0 disables this), no target was the level hover, and the
+        robot, found again at robot_p, is within ``resume_max_drift_m`` of the target held."""
+        return (
+            self._resume_s > 0.0
+            and lasted_s <= self._resume_s + TIME_EPS_S
+            and not self._levelled
+            and _dist(robot_p, self._hold[0]) <= self._drift_m
+        )
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,7 +1,8 @@
 """The core: mode machine, engagement, fault reactions, and properties over random sessions.
 
 Ticks at 50 Hz (t = k / 50); every tick first gets that tick's samples. Defaults: hold_s 3.0,
-glove timeout 0.5 s; hand and shoulder timeout 0.2 s, robot 0.1 s, level hover after 0.5 s;
+glove timeout 0.5 s; hand and shoulder timeout 0.2 s, robot 0.1 s, level hover after 0.5 s, a
+failsafe of at most 0.3 s ridden through if the robot is found within 0.15 m of the held target;
 target limits 0.02 m and 0.03 rad per tick; keep-out 1.5 m; robot_outside_geofence beyond
 0.3 m outside the box; tracking_diverged after 1 s more than 1 m off the target.
 """
@@ -13,10 +14,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from teleopd.config import Config, EngageConfig, ModesConfig
+from teleopd.config import (
+    Config,
+    ConfigError,
+    EngageConfig,
+    ModesConfig,
+    SafetyConfig,
+    parse_config,
+)
 from teleopd.core import (
     BAD_GLOVE,
     BAD_POSE,
@@ -467,6 +475,209 @@ def test_failsafe_ignores_gestures_and_recovery_restarts_holds() -> None:
     assert rig.changes()[-1] == (round(back.t + 3.02, 9), "idle", "operation", "gesture")
 
 
+# --- a brief robot dropout is ridden through (resume_within_s 0.3, resume_max_drift_m 0.15) ---
+
+
+def drop_robot(rig: Rig, ticks: int, how: str = "untracked") -> TickResult:
+    """The robot's samples untracked (stale at once) or not sent (stale once 0.1 s old) for this
+    many ticks, then sent as before; the last result of the dropout."""
+    if how == "untracked":
+        rig.untracked = {"robot"}
+    else:
+        rig.send = {"hand", "shoulder", "glove"}
+    result = rig.run(ticks * DT)
+    rig.untracked, rig.send = set(), {"robot", "hand", "shoulder", "glove"}
+    return result
+
+
+@pytest.mark.parametrize("how", ["untracked", "dropped"])
+def test_brief_robot_dropout_resumes_operation_without_a_jump(how: str) -> None:
+    """Robot gone 0.16 s in Operation, found 0.1 m off in x, the hand moved 0.1 m in y meanwhile:
+    the failsafe returns to Operation, the target going on from the held one at the speed limit
+    (no re-seed at the robot's pose) to where Operation from its t0 puts it."""
+    rig = Rig()
+    rig.engage()
+    held = rig.run(0.5)
+    np.testing.assert_allclose(held.target_p, [0.0, 0.0, 1.0], atol=1e-12)
+    lost = drop_robot(rig, 8, how)
+    assert lost.mode == "failsafe"
+    np.testing.assert_array_equal(lost.target_p, held.target_p)
+    rig.robot_p = v(0.1, 0.0, 1.0)
+    rig.hand_p = rig.hand_p + v(0.0, 0.1, 0.0)
+    back = rig.tick()
+    assert back.mode == "operation" and ROBOT_STALE not in back.faults
+    entered = rig.changes()[-2]
+    assert entered[1:] == ("operation", "failsafe", "robot_stale")
+    assert rig.changes()[-1] == (round(back.t, 9), "failsafe", "operation", "robot_resumed")
+    np.testing.assert_allclose(back.target_p, [0.0, 0.02, 1.0], atol=1e-12)  # one 0.02 m step
+    np.testing.assert_allclose(rig.run(0.5).target_p, [0.0, 0.1, 1.0], atol=1e-12)
+    assert rig.core.mode == "operation"
+
+
+def test_brief_robot_dropout_resumes_spherical_with_its_r() -> None:
+    """Spherical with r growing 0.01 per tick along x: after a 0.16 s dropout, with the robot
+    found 0.1 m nearer the shoulder than the held target, r goes on from where it was (re-entry
+    would restart it at the robot's distance, 0.1 m shorter)."""
+    rig = spherical_rig()
+    held = rig.tick()
+    rig.robot_p = held.target_p - v(0.1, 0.0, 0.0)
+    lost = drop_robot(rig, 8)
+    np.testing.assert_array_equal(lost.target_p, held.target_p)
+    back = rig.tick()
+    assert back.mode == "spherical"
+    assert rig.changes()[-1] == (round(back.t, 9), "failsafe", "spherical", "robot_resumed")
+    np.testing.assert_allclose(back.target_p, held.target_p + v(0.01, 0.0, 0.0), atol=1e-9)
+    np.testing.assert_allclose(rig.tick().target_p, held.target_p + v(0.02, 0.0, 0.0), atol=1e-9)
+
+
+def test_brief_robot_dropout_resumes_locking_on_its_locked_pose() -> None:
+    """Locking after a dropout holds the pose it locked, not the robot's pose when found again."""
+    rig = Rig()
+    rig.engage()
+    rig.gesture = "locking"
+    rig.run(3.0 + DT)
+    rig.gesture = None
+    locked = rig.run(0.5)
+    assert locked.mode == "locking"
+    rig.robot_p = v(0.1, 0.05, 1.0)
+    drop_robot(rig, 8)
+    back = rig.tick()
+    assert back.mode == "locking" and rig.changes()[-1][3] == "robot_resumed"
+    for result in (back, rig.run(1.0)):
+        np.testing.assert_array_equal(result.target_p, locked.target_p)
+
+
+@pytest.mark.parametrize(("ticks", "mode"), [(15, "operation"), (16, "idle")])
+def test_a_failsafe_longer_than_resume_within_s_goes_idle_at_the_robots_pose(
+    ticks: int, mode: str
+) -> None:
+    """Untracked for 15 ticks (failsafe 0.30 s, the limit): resumed; 16 ticks (0.32 s): idle,
+    the target re-seeded where the robot is found (0.1 m off), as after any long dropout."""
+    rig = Rig()
+    rig.engage()
+    drop_robot(rig, ticks)
+    rig.robot_p = v(0.1, 0.0, 1.0)
+    back = rig.tick()
+    assert back.mode == mode
+    if mode == "idle":
+        assert rig.changes()[-1] == (round(back.t, 9), "failsafe", "idle", "robot_recovered")
+        np.testing.assert_array_equal(back.target_p, rig.robot_p)
+    else:
+        np.testing.assert_allclose(back.target_p, [0.0, 0.0, 1.0], atol=1e-12)
+
+
+@pytest.mark.parametrize(("off_m", "mode"), [(0.14, "operation"), (0.16, "idle")])
+def test_a_robot_found_farther_than_resume_max_drift_m_goes_idle(off_m: float, mode: str) -> None:
+    """Found 0.14 m from the held target: resumed; 0.16 m (over 0.15): idle at its pose."""
+    rig = Rig()
+    rig.engage()
+    drop_robot(rig, 5)
+    rig.robot_p = v(0.0, off_m, 1.0)
+    back = rig.tick()
+    assert back.mode == mode
+    expected = [0.0, 0.0, 1.0] if mode == "operation" else rig.robot_p
+    np.testing.assert_allclose(back.target_p, expected, atol=1e-12)
+
+
+def test_a_dropout_entered_from_idle_stays_idle() -> None:
+    """Idle has nothing to resume: a brief dropout ends in idle at the robot's pose."""
+    rig = Rig()
+    rig.run(1.0)
+    drop_robot(rig, 5)
+    rig.robot_p = v(0.1, 0.0, 1.0)
+    back = rig.tick()
+    assert back.mode == "idle"
+    assert rig.changes() == [
+        (round(back.t - 5 * DT, 9), "idle", "failsafe", "robot_stale"),
+        (round(back.t, 9), "failsafe", "idle", "robot_recovered"),
+    ]
+    np.testing.assert_array_equal(back.target_p, rig.robot_p)
+
+
+@pytest.mark.parametrize("when", ["at_recovery", "during_the_failsafe"])
+def test_a_disengaging_fault_at_or_during_a_brief_failsafe_goes_idle(when: str) -> None:
+    """fc_heartbeat_lost raised on the tick the robot is found again, or standing for one tick
+    of the failsafe and gone by then: idle at the robot's pose, not the mode left."""
+    rig = Rig()
+    rig.engage()
+    rig.untracked = {"robot"}
+    rig.run(2 * DT)
+    if when == "during_the_failsafe":
+        rig.link_faults = (FC_HEARTBEAT_LOST,)
+    rig.tick()
+    rig.link_faults = ()
+    rig.run(2 * DT)
+    rig.untracked = set()
+    rig.robot_p = v(0.1, 0.0, 1.0)
+    if when == "at_recovery":
+        rig.link_faults = (FC_HEARTBEAT_LOST,)
+    back = rig.tick()
+    assert back.mode == "idle"
+    assert rig.changes()[-1] == (round(back.t, 9), "failsafe", "idle", "robot_recovered")
+    np.testing.assert_array_equal(back.target_p, rig.robot_p)
+
+
+@pytest.mark.parametrize("how", ["one_tick", "same_instant"])
+@pytest.mark.parametrize(("resume_within_s", "mode"), [(0.3, "operation"), (0.0, "idle")])
+def test_resume_within_s_zero_disables_the_ride_through(
+    resume_within_s: float, mode: str, how: str
+) -> None:
+    """resume_within_s = 0: a one-tick dropout in Operation ends in idle, and so does a failsafe
+    that lasted no time at all (a fresh sample and a second tick at the same instant)."""
+    rig = Rig(config=Config(safety=SafetyConfig(resume_within_s=resume_within_s)))
+    rig.engage()
+    rig.untracked = {"robot"}
+    lost = rig.tick()
+    assert lost.mode == "failsafe"
+    t = lost.t if how == "same_instant" else rig.t
+    rig.core.on_mocap(t, {"robot": PoseSample(rig.robot_p.copy(), UNIT_Q, True, t)})
+    assert rig.core.tick(t).mode == mode
+
+
+def test_a_failsafe_that_reached_the_level_hover_goes_idle() -> None:
+    """robot_timeout_s 0.3, level hover after 0.35 s: the robot not sent from 1 tick past the
+    engagement is stale at 0.32 s, level at 0.36 s and back at 0.38 s, so the failsafe lasted
+    0.06 s (within resume_within_s) but it flew the level hover: idle."""
+    safety = SafetyConfig(robot_timeout_s=0.3, level_hover_after_s=0.35, resume_within_s=0.3)
+    rig = Rig(config=Config(safety=safety))
+    rig.engage()
+    drop_robot(rig, 18, "dropped")
+    assert LEVEL_HOVER in rig.results[-1].faults
+    back = rig.tick()
+    assert back.mode == "idle" and rig.changes()[-1][3] == "robot_recovered"
+
+
+def test_a_resume_restarts_the_gesture_hold() -> None:
+    """The Locking gesture shown from 1 s before a dropout: the hold restarts at the resume (t_b)
+    and completes at t_b + 3.02, not 3 s after it was first shown."""
+    rig = Rig()
+    rig.engage()
+    rig.gesture = "locking"
+    rig.run(1.0)
+    drop_robot(rig, 5)
+    back = rig.tick()
+    assert back.mode == "operation"
+    rig.run_until(back.t + 3.0)
+    assert rig.core.mode == "operation"
+    rig.tick()
+    assert rig.changes()[-1] == (round(back.t + 3.02, 9), "operation", "locking", "gesture")
+
+
+@pytest.mark.parametrize(
+    ("values", "message"),
+    [
+        ({"resume_within_s": 0.5}, "resume_within_s must be shorter than level_hover_after_s"),
+        ({"level_hover_after_s": 0.2}, "resume_within_s must be shorter than level_hover_after_s"),
+        ({"resume_within_s": -0.1}, "safety.resume_within_s"),
+        ({"resume_max_drift_m": 0.0}, "safety.resume_max_drift_m"),
+    ],
+)
+def test_ride_through_config_is_validated(values: dict[str, float], message: str) -> None:
+    """resume_within_s must be >= 0 and shorter than level_hover_after_s; the drift positive."""
+    with pytest.raises(ConfigError, match=message):
+        parse_config({"safety": values}, "<test>")
+
+
 def test_stale_glove_keeps_mode_and_blocks_switching() -> None:
     """Spherical shown 2 s, glove silent 0.6 s, shown again: switch 3 s after it resumes."""
     rig = Rig()
@@ -617,6 +828,7 @@ def test_tracking_diverged_in_idle_reseeds_and_blocks_engaging() -> None:
 FAULTS_TO_INJECT = [
     "robot_drop",  # no robot samples
     "robot_untracked",
+    "robot_blips",  # untracked for the first "blip" ticks of every 25: brief failsafes
     "robot_pushed",  # the robot is dragged at "push" m/s, faster than it follows its target
     "hand_drop",
     "hand_untracked",
@@ -638,10 +850,12 @@ segments = st.fixed_dictionaries(
         "fault": st.sampled_from([None] * len(FAULTS_TO_INJECT) + FAULTS_TO_INJECT),
         "aligned": st.sampled_from([True, True, False]),  # hand attitude = robot attitude
         "push": st.tuples(*[st.floats(-10.0, 10.0)] * 3),
+        "blip": st.integers(1, 20),  # 0.02 to 0.4 s, across resume_within_s (0.3 s)
     }
 )
 ENGAGE = {"ticks": 155, "gesture": "operation", "hand_v": (0.0, 0.0, 0.0), "yaw_rate": 0.0,
-          "reach": 0.3, "fault": None, "aligned": True, "push": (0.0, 0.0, 0.0)}  # fmt: skip
+          "reach": 0.3, "fault": None, "aligned": True, "push": (0.0, 0.0, 0.0),
+          "blip": 1}  # fmt: skip
 MARGIN_M = CONFIG.safety.geofence_margin_m
 
 
@@ -678,6 +892,11 @@ class World:
     sent_robot_p: np.ndarray | None = None  # the robot position sent this tick, if tracked
     link_faults: tuple[str, ...] = ()  # this tick's
     unblocked_t: float = -math.inf  # when a disengaging fault or a failsafe last ended
+    target_p: np.ndarray | None = None  # the last target
+    left: str = "idle"  # the mode the current (or last) failsafe left
+    failsafe_t: float = 0.0  # when it was entered
+    held_p: np.ndarray | None = None  # the target it held (the last one before it)
+    clean: bool = True  # no level hover and no disengaging fault at any of its ticks so far
     watch: GloveWatch = field(default_factory=GloveWatch)
 
     def send(self, core: Core, t: float, seg: dict) -> None:
@@ -691,7 +910,8 @@ class World:
         bodies = {}
         self.sent_robot_p = None
         if fault != "robot_drop":
-            tracked = fault != "robot_untracked"
+            blip = fault == "robot_blips" and round(t / DT) % 25 < seg["blip"]
+            tracked = fault != "robot_untracked" and not blip
             bodies["robot"] = PoseSample(self.robot_p.copy(), self.robot_q.copy(), tracked, t)
             self.last_robot_t = t if tracked else self.last_robot_t
             self.sent_robot_p = self.robot_p.copy() if tracked else None
@@ -716,6 +936,7 @@ class World:
     def follow(self, result: TickResult) -> None:
         """The robot follows its target (eq. (1), t_p = 0.3 s; attitude at once)."""
         if result.target_p is not None and result.target_q is not None:
+            self.target_p = result.target_p.copy()
             self.robot_p = self.robot_p + DT / 0.3 * (result.target_p - self.robot_p)
             self.robot_q = result.target_q.copy()
 
@@ -730,9 +951,28 @@ def outside_by(p: np.ndarray) -> float:
     return float(np.linalg.norm(p - np.clip(p, LO, HI)))
 
 
+def brief(world: World, result: TickResult) -> bool | None:
+    """Whether the failsafe ending at this tick may return to the mode it left: that was not
+    idle, it lasted at most 0.3 s, flew no level hover, no disengaging fault stood at any of
+    its ticks or at this one, and the robot is found within 0.15 m of the target held (None:
+    within rounding of that distance, either way)."""
+    assert world.sent_robot_p is not None and world.held_p is not None
+    drift = float(np.linalg.norm(world.sent_robot_p - world.held_p))
+    if abs(drift - 0.15) < 1e-9:
+        return None
+    return (
+        world.left != "idle"
+        and result.t - world.failsafe_t <= 0.3 + 1e-9
+        and world.clean
+        and not blocking(world, result)
+        and drift < 0.15
+    )
+
+
 def check_mode_changes(world: World, result: TickResult, mode: str) -> str:
     """Mode changes only by a full hold (not blocked, held afresh since the last block), a stale
-    robot, its recovery, or a disengaging fault (to idle); the new mode."""
+    robot, its recovery (back to the mode left exactly when the failsafe was brief, else idle),
+    or a disengaging fault (to idle); the new mode."""
     t = result.t
     for event in result.events:
         if not isinstance(event, ModeChanged):
@@ -746,24 +986,37 @@ def check_mode_changes(world: World, result: TickResult, mode: str) -> str:
         elif event.reason == "robot_stale":
             old = world.last_robot_t is None or t - world.last_robot_t > 0.1 + 1e-9
             assert event.to_mode == "failsafe" and (old or world.robot_lost)
+            world.left, world.failsafe_t, world.held_p = mode, t, world.target_p
+            world.clean = True
         elif event.reason in DISENGAGING:
             assert event.to_mode == "idle" and event.reason in blocking(world, result)
             if event.reason == ROBOT_OUTSIDE_GEOFENCE:
                 assert world.sent_robot_p is not None
                 assert outside_by(world.sent_robot_p) > MARGIN_M
+        elif event.reason == "robot_resumed":
+            assert event.from_mode == "failsafe" and event.to_mode == world.left
+            assert brief(world, result) is not False
         else:
             assert (event.reason, event.from_mode, event.to_mode) == (
                 "robot_recovered", "failsafe", "idle")  # fmt: skip
+            assert brief(world, result) is not True
         mode = event.to_mode
     assert result.mode == mode
+    if mode == "failsafe":
+        world.clean &= LEVEL_HOVER not in result.faults and not blocking(world, result)
     if blocking(world, result):
         assert mode in ("idle", "failsafe")
     return mode
 
 
 def recovered(result: TickResult) -> bool:
-    """The robot pose came back this tick (failsafe to idle)."""
+    """The robot pose came back this tick and the core went to idle (a resume is not this)."""
     return any(isinstance(e, ModeChanged) and e.reason == "robot_recovered" for e in result.events)
+
+
+def left_failsafe(result: TickResult) -> bool:
+    """The robot pose came back this tick: to idle or to the mode the failsafe left."""
+    return any(isinstance(e, ModeChanged) and e.from_mode == "failsafe" for e in result.events)
 
 
 def reseeded(result: TickResult) -> bool:
@@ -806,23 +1059,35 @@ def check_target(world: World, result: TickResult, prev: TickResult | None) -> N
         assert after >= (1.5 - 1e-9 if before >= 1.5 else before - 1e-9)
 
 
+def blips(ticks: int) -> dict:
+    """A segment of Operation's hand at rest with the robot untracked for the first ticks of
+    every 25 (8: every failsafe ridden through; 16: 0.32 s, so after a first, shorter, one they
+    end in idle)."""
+    return {**ENGAGE, "gesture": None, "ticks": 100, "fault": "robot_blips", "blip": ticks}
+
+
 @settings(max_examples=150, deadline=None)
+@example(robot0=(0.0, 0.0, 1.0), engage_first=True, session=[blips(8)])
+@example(robot0=(0.0, 0.0, 1.0), engage_first=True, session=[blips(16)])
 @given(
     robot0=st.tuples(st.floats(-3.0, 3.0), st.floats(-2.5, 2.5), st.floats(0.2, 1.8)),
     engage_first=st.booleans(),
     session=st.lists(segments, min_size=1, max_size=5),
 )
 def test_random_sessions(robot0: tuple, engage_first: bool, session: list) -> None:
-    """Random hand, shoulder, robot and glove streams, with dropouts, bad samples, a robot
-    dragged off (out of the geofence, away from its target) and a silent flight controller.
+    """Random hand, shoulder, robot and glove streams, with dropouts (also brief, repeated
+    robot blips), bad samples, a robot dragged off (out of the geofence, away from its target)
+    and a silent flight controller.
 
     Every tick: the target is finite, inside the geofence, moves at most 0.02 m and 0.03 rad,
     and never enters the keep-out (if the hand walks onto it, it only backs away), except on a
-    re-seed (recovery from failsafe, tracking_diverged raised), where it is the robot's pose
-    moved into the box and out of the keep-out. A mode changes by gesture only after that
-    gesture was shown for hold_s without a break and without a disengaging fault, to failsafe
-    only with a stale robot pose, out of failsafe only to idle, and to idle on a disengaging
-    fault, under which no mode but idle (or failsafe) is ever flown.
+    re-seed (recovery from failsafe to idle, tracking_diverged raised), where it is the robot's
+    pose moved into the box and out of the keep-out; a failsafe ridden through is rate-limited
+    like any tick. A mode changes by gesture only after that gesture was shown for hold_s
+    without a break and without a disengaging fault, to failsafe only with a stale robot pose,
+    out of failsafe back to the mode it left exactly when the failsafe was brief (see brief),
+    else to idle, and to idle on a disengaging fault, under which no mode but idle (or
+    failsafe) is ever flown.
     """
     core = Core(CONFIG)
     world = World(robot_p=v(*robot0))
@@ -842,7 +1107,7 @@ def test_random_sessions(robot0: tuple, engage_first: bool, session: list) -> No
                 assert world.last_robot_t is None
                 continue
             now_blocked = bool(blocking(world, result))
-            if (blocked and not now_blocked) or recovered(result):
+            if (blocked and not now_blocked) or left_failsafe(result):
                 world.unblocked_t = t
             blocked = now_blocked
             check_target(world, result, prev)

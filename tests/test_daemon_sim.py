@@ -7,6 +7,7 @@ fixed sleep standing in for synchronisation.
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import signal
 import time
@@ -19,7 +20,8 @@ import pytest
 
 from teleopd.config import Config
 from teleopd.geometry import quat_error_angle
-from teleopd.sim.runner import SimSession, sim_session
+from teleopd.recording import load_session
+from teleopd.sim.runner import FLIGHT_LOGS, SimSession, sim_session
 from tests.simulated import loopback_config, scenario
 
 ANY_PORT = ("127.0.0.1", 0)
@@ -78,9 +80,19 @@ def test_daemon_flies_the_world_in_operation_mode(
 ) -> None:
     """Heartbeats at 1 Hz, setpoints at >= 95 Hz, Operation on a held gesture, the robot follows
     the hand's displacement (0.3, 0, 0.2) m, the exit gesture returns to idle, SIGTERM exits 0;
-    with Motive at 120 Hz the control tick runs on its own deadlines, at 200 Hz on the frames."""
+    with Motive at 120 Hz the control tick runs on its own deadlines, at 200 Hz on the frames;
+    either way nearly every setpoint's MPC problem was built before its tick."""
     result = asyncio.run(_follow(loopback_config(), tmp_path, mocap_rate_hz=mocap_rate_hz))
     assert tick in (tmp_path / "daemon.log").read_text()
+    stats = json.loads((tmp_path / "daemon-stats.json").read_text())
+    assert stats["prepared_setpoints"] >= 0.9 * stats["setpoints"] > 0
+    # The control tick runs the mode tick on its own 50 Hz deadlines (every other control tick).
+    records = load_session(tmp_path / FLIGHT_LOGS).records
+    ticks = np.array([r["now"] for r in records if r["kind"] == "tick"])
+    controls = np.array([r["now"] for r in records if r["kind"] == "control"])
+    assert len(ticks) / (ticks[-1] - ticks[0]) == pytest.approx(50.0, rel=0.02)
+    assert len(controls) / (controls[-1] - controls[0]) == pytest.approx(100.0, rel=0.02)
+    assert np.median(np.diff(ticks)) == pytest.approx(0.02, abs=0.001)
     moved = result["moved"]
     assert isinstance(moved, np.ndarray)
     np.testing.assert_allclose(moved, [0.3, 0.0, 0.2], atol=0.03)

@@ -357,6 +357,72 @@ def test_robot_lost_goes_failsafe_and_comes_back_idle_at_its_pose(tmp_path: Path
     }
 
 
+DROPOUT_S = 0.2
+
+
+def test_robot_frames_dropped_for_200ms_are_ridden_through_in_operation(tmp_path: Path) -> None:
+    """Every mocap frame dropped for 0.2 s in Operation while the robot moves (Motive or the
+    machine stalling; to the core it is the same as the rigid body dropped for a few frames):
+    failsafe once the robot pose is robot_timeout_s old, then back in Operation as soon as frames
+    arrive (robot_resumed, never idle), the target going on from the held one at the speed limit,
+    and the robot ends the move near its target."""
+    config = loopback_config()
+    max_step = config.safety.max_speed_m_s * STATUS_PERIOD_S
+
+    async def run() -> dict[str, Any]:
+        async with _flight(config, tmp_path, ["mocap"]) as (session, proxies):
+            move_start = await _into_the_move(session, 1.0)
+            cut = _now(session)
+            proxies["mocap"].cut("to_client", DROPOUT_S)
+            failsafe, failsafe_at = await _first(session, lambda s: s.mode == "failsafe", 1.0, cut)
+            back, back_at = await _first(session, lambda s: s.mode != "failsafe", 2.0, failsafe_at)
+            await _until(session, move_start + 4.0)  # the hand stopped at 3.0: the robot too
+            during = _statuses(session, failsafe_at, back_at)
+            after = _statuses(session, back_at)
+            target = np.array(session.telemetry.statuses[-1].target_p)
+            end_error = float(np.linalg.norm(session.world.truth().p - target))
+            counts = dict(proxies["mocap"].channels["to_client"].counts)
+        return {
+            "failsafe": failsafe,
+            "back": back,
+            "during": during,
+            "after": after,
+            "end_error_m": end_error,
+            "counts": counts,
+            "log": (tmp_path / "daemon.log").read_text(),
+            "times": {
+                "failsafe_ms": _ms(failsafe_at - cut),
+                "failsafe_lasted_ms": _ms(back_at - failsafe_at),
+                "resumed_ms_after_frames_back": _ms(back_at - (cut + DROPOUT_S)),
+            },
+        }
+
+    result = asyncio.run(run())
+    assert result["counts"]["cut"] >= 0.8 * 120 * DROPOUT_S  # Motive sends at 120 Hz
+    assert "robot_stale" in result["failsafe"].faults
+    back = result["back"]
+    assert back.mode == "operation" and "robot_stale" not in back.faults
+    assert all(s.mode == "operation" for s in result["after"])
+    assert "from_mode='failsafe', to_mode='operation', reason='robot_resumed'" in result["log"]
+    held = np.array([s.target_p for s in result["during"]])
+    np.testing.assert_allclose(held, held[:1].repeat(len(held), axis=0), atol=1e-9)
+    after = np.array([s.target_p for s in result["after"]])
+    jump = float(np.linalg.norm(after[0] - held[-1]))
+    steps = np.linalg.norm(np.diff(after, axis=0), axis=1)
+    assert jump <= 2 * max_step  # the first status may be a mode tick after the resume
+    assert steps.max() <= 1.5 * max_step  # statuses are 20 ms apart give or take a few ms
+    assert result["end_error_m"] < 0.05
+    RESULTS["robot_frames_dropped_200ms"] = {
+        **result["times"],
+        "frames_cut": result["counts"]["cut"],
+        "first_target_from_held_m": round(jump, 4),
+        "max_step_after_m": round(float(steps.max()), 4),
+        "end_error_m": round(result["end_error_m"], 4),
+        "blind_level_hover": any("blind_level_hover" in s.faults for s in result["during"]),
+        **_stats(tmp_path),
+    }
+
+
 def test_recovery_from_a_lost_robot_pose_targets_where_it_is_now() -> None:
     """Sans-I/O: the robot is lost for 2 s and seen again 1 m away; the first idle target is
     where it is now."""

@@ -273,3 +273,76 @@ def test_rotor_lag_and_command_latency_leave_a_step_damped(
         positions.append(x[:3].copy())
     assert max(angles) < 10.0 and max(angles[settled_tick:]) < 0.5
     assert np.abs(np.array(positions[300:]) - target).max() < 0.01
+
+
+def _prepared_flight(predict_ahead: bool) -> tuple[np.ndarray, np.ndarray, list[MpcResult]]:
+    """A 90 degree pitch and a 1 m step flown twice from the same states: by an Mpc that builds
+    each tick's QP at the tick, and by one prepared 10 ms ahead from a constant-velocity guess
+    of the last tick's state (predict_ahead; else that state as it was). Commands of both,
+    the second's results."""
+    built, prepared = Mpc(ROBOT, CFG), Mpc(ROBOT, CFG)
+    target_p = np.array([1.0, 0.0, 1.0])
+    x = built.model.hover_state(np.array([0.0, 0.0, 1.0]))
+    ours, theirs, results = [], [], []
+    for tick in range(300):
+        now = tick * 0.01
+        a = built.step(x, target_p, PITCH_90, now)
+        b = prepared.step(x, target_p, PITCH_90, now)
+        u = np.concatenate((a.thrust, a.servo_cmd))
+        ours.append(np.concatenate((b.thrust, b.servo_cmd)))
+        theirs.append(u)
+        results.append(b)
+        guess = x.copy()
+        for _ in range(10):
+            x = built.model.step(x, u, 1e-3)  # both see the same states: the built one flies
+        if predict_ahead:
+            guess[:3] += 0.01 * guess[3:6]
+        prepared.prepare(guess, target_p, PITCH_90, now + 0.01)
+    return np.array(ours), np.array(theirs), results
+
+
+@pytest.mark.parametrize("predict_ahead", [True, False])
+def test_a_prepared_tick_commands_what_a_tick_built_at_the_measurement_would(
+    predict_ahead: bool,
+) -> None:
+    # The tick adds z_0 = x - x_pred to the prepared QP: the prediction's error (a guess of
+    # the position 10 ms ahead, or no prediction at all) changes the command only through
+    # the linearization point, far below the command's own scale.
+    ours, theirs, results = _prepared_flight(predict_ahead)
+    assert all(r.prepared for r in results[1:]) and not results[0].prepared
+    assert all(r.fault is None for r in results)
+    assert np.abs(ours[:, :4] - theirs[:, :4]).max() < 0.02 * HOVER_THRUST
+    assert np.abs(ours[:, 4:] - theirs[:, 4:]).max() < 0.01  # rad
+
+
+def test_a_preparation_for_another_tick_target_or_feedforward_is_not_used() -> None:
+    mpc = Mpc(ROBOT, CFG)
+    x = mpc.model.hover_state(np.array([0.0, 0.0, 1.0]))
+    target = np.array([0.2, 0.0, 1.0])
+    mpc.step(x, target, IDENTITY_Q, 0.0)
+    other = np.array([0.3, 0.0, 1.0])
+    cases = [  # prepared for (target, at, feedforward), then ticked at 0.01 with target
+        ((other, 0.01, True), False),
+        ((target, 0.02, True), False),
+        ((target, 0.01, False), False),
+        ((target, 0.0105, True), True),  # within PREPARED_WITHIN_S
+    ]
+    for (p, at, feedforward), used in cases:
+        assert mpc.prepare(x, p, IDENTITY_Q, at, feedforward)
+        result = mpc.step(x, target, IDENTITY_Q, 0.01)
+        assert result.prepared is used and result.fault is None
+    # A preparation serves one tick only.
+    assert not mpc.step(x, target, IDENTITY_Q, 0.02).prepared
+
+
+def test_an_unusable_prediction_prepares_nothing_and_the_tick_builds_its_own() -> None:
+    mpc = Mpc(ROBOT, CFG)
+    x = mpc.model.hover_state(np.array([0.0, 0.0, 1.0]))
+    target = np.array([0.2, 0.0, 1.0])
+    bad = x.copy()
+    bad[0] = math.nan
+    assert not mpc.prepare(bad, target, IDENTITY_Q, 0.01)
+    result = mpc.step(x, target, IDENTITY_Q, 0.01)
+    assert not result.prepared and result.fault is None
+    with pytest.raises(ValueError):
+        mpc.prepare(x[:10], target, IDENTITY_Q, 0.02)

@@ -34,10 +34,11 @@ def _fly(paper: Scenario, folder: Path) -> dict[str, object]:
 def test_paper_experiment_completes_with_the_valve_docked(tmp_path: Path) -> None:
     paper = scenario("paper_experiment")
     summary = _fly(paper, tmp_path / "first")
-    # Known issue (see the session note): on this 2-core machine the simulated Motive, a
-    # Python process beside the daemon, sometimes stalls past robot_timeout_s (0.1 s) and the
-    # daemon rightly goes to failsafe. That is the harness, not the code under test: fly once
-    # more; the checks below are the same for the second run.
+    # On this 2-core VM the whole machine now and then stops every process for 80-120 ms, and
+    # the robot pose goes stale (robot_timeout_s, 0.1 s): a failsafe that the daemon rides
+    # through (back in the mode it left, not a change in summary["modes"]). A stall past
+    # safety.resume_within_s (0.3 s) would end the mode, by design; that is the harness, not
+    # the code under test: fly once more; the checks below are the same for the second run.
     if "failsafe" in summary["modes"]:  # type: ignore[operator]
         summary = _fly(paper, tmp_path / "second")
     assert summary["modes"] == paper.expected_modes()

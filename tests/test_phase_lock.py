@@ -87,3 +87,27 @@ def test_dropped_frames_keep_the_period_and_a_stopped_stream_holds_the_phase() -
         lock.on_frame(arrival)
     assert lock.frame_period_s == pytest.approx(0.005)
     assert lock.shift(t[-1] + 0.5) == 0.0  # nothing for half a second: no phase to follow
+
+
+# Robot-frame arrival intervals (us) read by the daemon in the simulated world at 200 Hz, two
+# windows of a 30 s run in which the plain median of the intervals left the 2 % tolerance
+# (207.9 and 205.2 Hz) and unlocked the tick: frames alternate read late and on time.
+_RECORDED_200_HZ = """
+    5322 4656 5347 4654 5346 4679 5323 4627 5354 4685 5491 4483 5380 4635 5342 4676 5346 4631
+    5351 4667 5330 4656 6129 4164 4709 5038 5323 4614 5390 4627 5357 4600
+    585 278 272 146 140 4023 4972 5168 5852 4037 5312 4719 5286 4699 5549 4423 5557 4468 5279
+    4739 5304 4661 5335 4700 5264 4721 5219 4834 5109 4911 5140 4785
+"""
+RECORDED_200_HZ_US = [int(us) for us in _RECORDED_200_HZ.split()]
+
+
+def test_frames_read_late_behind_other_work_keep_the_lock() -> None:
+    lock = PhaseLock(CONTROL_S, TIMEOUT_S, STEP_S)
+    arrival = 0.0
+    lock.on_frame(arrival)
+    for interval_us in RECORDED_200_HZ_US:
+        arrival += interval_us * 1e-6
+        lock.on_frame(arrival)
+        if lock.mocap_rate_hz is not None:
+            assert lock.frame_period_s == pytest.approx(0.005)
+            assert lock.mocap_rate_hz == pytest.approx(200.0, rel=0.02)

@@ -27,6 +27,15 @@ iterates with over-relaxation off (alpha = 1): from a warm start it converges in
 where the default 1.6 needs 10-20. A target farther than ``max_position_error_m`` is seen at that
 distance (a carrot), which keeps the speed limit slack and the solve short after a target jump.
 
+Real-time iteration: ``prepare`` builds the tick's QP ahead of it, around the state the estimator
+predicts for the tick's time; the tick (``step``) then starts it from the measurement, z_0 =
+x ⊟ x̄ entering the first dynamics row as Ad z_0 (all other data is relative to x̄ and stays
+exact), and solves. That takes the build (about half of a step) off the path from a mocap frame
+to its setpoint. A tick without a matching preparation builds around its own measurement, as
+before. The disturbance observer still takes each tick's measurement before its solve, and the
+change of its estimate since the build corrects the affine term; only the reference input
+(``hold_input``) uses the build's estimate.
+
 Offset-free: a disturbance observer (``DisturbanceObserver``) low-passes the acceleration
 residual between ticks into a constant world linear acceleration and body angular acceleration
 that the prediction model carries; the allocated reference input includes it too. The observer,
@@ -80,6 +89,9 @@ _VW = np.r_[V, W]  # v and omega in the full state
 _EVW = np.r_[EV, EW]  # v and omega in the error state
 _ACCEPTED = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 _TIME_LIMIT = osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED
+PREPARED_WITHIN_S = 0.0025
+"""A tick this close to the time a QP was prepared for uses it (the horizon then starts up to
+2.5 ms off, 2.5 mm of a 1 m/s target); farther, the tick builds its own."""
 
 
 class Plan:
@@ -87,23 +99,49 @@ class Plan:
     reads it, and expanding it every tick cost 40 us of a 450 us step (replay, this machine)."""
 
     def __init__(
-        self, model: RobotModel, x_bar: Array, u: Array, n: int, z: Array | None, w: Array | None
+        self,
+        model: RobotModel,
+        x0: Array,
+        x_bar: Array,
+        u: Array,
+        n: int,
+        z: Array | None,
+        w: Array | None,
     ) -> None:
-        """Plan from x_bar: error states z (n, 16) and input deviations w (n, 8) from u, or
-        (z, w None) u and x_bar held over the horizon (the fallback flew)."""
-        self._model, self._x_bar, self._u, self._n, self._z, self._w = model, x_bar, u, n, z, w
+        """Plan from the measured x0: error states z (n, 16) around x_bar and input deviations
+        w (n, 8) from u, or (z, w None) u and x0 held over the horizon (the fallback flew)."""
+        self._model, self._x0, self._x_bar, self._u = model, x0, x_bar, u
+        self._n, self._z, self._w = n, z, w
 
     def states(self) -> Array:
         """(N + 1, 17) predicted states, [0] the measured one."""
         if self._z is None:
-            return np.tile(np.nan_to_num(self._x_bar), (self._n + 1, 1))
-        return np.vstack((self._x_bar, self._model.retract(self._x_bar, self._z)))
+            return np.tile(np.nan_to_num(self._x0), (self._n + 1, 1))
+        return np.vstack((self._x0, self._model.retract(self._x_bar, self._z)))
 
     def inputs(self) -> Array:
         """(N, 8) predicted inputs."""
         if self._w is None:
             return np.tile(self._u, (self._n, 1))
         return self._u + self._w
+
+
+@dataclass(frozen=True, slots=True)
+class _Preparation:
+    """What a prepared QP was built for: its tick's time, target and feedforward."""
+
+    at: float
+    target_p: Array
+    target_q: Array
+    feedforward: bool
+
+    def matches(self, target_p: Array, target_q: Array, now: float, feedforward: bool) -> bool:
+        """True if the tick at now with this target may use it."""
+        return (
+            abs(now - self.at) <= PREPARED_WITHIN_S
+            and feedforward == self.feedforward
+            and bool((target_p == self.target_p).all() and (target_q == self.target_q).all())
+        )
 
 
 @dataclass(frozen=True)
@@ -119,6 +157,7 @@ class MpcResult:
     disturbance: Array  # (6,) estimated world linear and body angular acceleration
     iterations: int  # OSQP iterations
     relinearized: bool  # the dynamics matrices were refreshed this tick
+    prepared: bool = False  # the tick used a preparation (``Mpc.prepare``)
 
     @property
     def predicted_x(self) -> Array:
@@ -212,12 +251,19 @@ class DisturbanceObserver:
         """Start the residual afresh at the next sample (this tick's state was unusable)."""
         self._now = None
 
+    def rotors_at(self, cmd: Array, now: float) -> Array:
+        """The rotors' thrust (4) at now under command cmd (8) since the last sample (settled on
+        cmd after a gap); the observer is not changed."""
+        h = math.inf if self._now is None else now - self._now
+        settle = math.exp(-h / self.model.airframe.rotor_tau) if 0.0 <= h <= self._dt else 0.0
+        thrust: Array = cmd[THRUST] + (self._u[THRUST] - cmd[THRUST]) * settle
+        return thrust
+
     def update(self, x: Array, cmd: Array, now: float) -> None:
         """Advance the rotors under command cmd (8) to now, then fold the residual into d̂."""
         h = 0.0 if self._now is None else now - self._now
         interval = 0.0 < h <= self._dt
-        settle = math.exp(-h / self.model.airframe.rotor_tau) if interval else 0.0
-        self._u[THRUST] = cmd[THRUST] + (self._u[THRUST] - cmd[THRUST]) * settle
+        self._u[THRUST] = self.rotors_at(cmd, now)
         self._u[SERVO_CMD] = cmd[SERVO_CMD]
         start = self.rates[_VW]  # this interval's start is the last one's end
         self.rates = self.model.dynamics(x, self._u)
@@ -333,9 +379,20 @@ class Mpc:
         self._u_bar = self.model.hover_input()
         self._lin = np.zeros(STATE_DIM)  # state the current Ad, Bd were built at
         self._lin_thrust = np.zeros(4)
+        self._a_d = np.zeros((NE, NE))
         self._gamma = np.zeros((NE, NE))
+        self._gamma_vw = self._gamma[:, _EVW]  # its v and omega columns (the disturbance's)
         self._drift = np.zeros(NE)
+        self._c_d = np.zeros(NE)  # the affine term Gamma c of every dynamics row
         self._fresh = False  # Ad, Bd have been built at least once
+        self._refreshed = False  # the last build refreshed them
+        self._x_bar = np.zeros(STATE_DIM)  # the state the QP was built around
+        self._rotors = np.zeros(4)  # the rotors' thrust at the build's time
+        self._acting = np.zeros(INPUT_DIM)  # that thrust and the servo command
+        self._lag = np.zeros(4)  # w_servo_cmd_minus_angle (a_cmd - a) at the build
+        self._z0 = np.zeros(NE)  # the measured deviation from x̄ at the tick
+        self._dist_built = np.zeros(DIST_DIM)  # the disturbance estimate the build used
+        self._prepared: _Preparation | None = None
         self.observer = DisturbanceObserver(self.model, mpc, self.dt)
         self._dist = self.observer.estimate
         self.motion = TargetMotion(mpc, self.dt)
@@ -473,6 +530,35 @@ class Mpc:
         self._u_bar = self.model.hover_input()
         self.observer.reset()
         self.motion.reset()
+        self._prepared = None
+
+    def prepare(
+        self,
+        x: Array,
+        target_p: Array,
+        target_q: Array,
+        at: float,
+        feedforward: bool = True,
+    ) -> bool:
+        """Build the QP of the tick expected at `at` around x (17), the state predicted for then.
+
+        The preparation phase of a real-time iteration: everything but the measurement is
+        written now, between ticks, so that the tick (``step`` with the same target and
+        feedforward, within ``PREPARED_WITHIN_S`` of at) only adds the measured deviation from
+        x and solves. False (nothing prepared) if x or the target is unusable.
+        """
+        x_bar, target_p, target_q = _arguments(x, target_p, target_q)
+        self._prepared = None
+        if not _usable(x_bar, target_p, target_q):
+            return False
+        x_bar[Q] /= math.sqrt(x_bar[Q] @ x_bar[Q])
+        target_q = target_q / math.sqrt(target_q @ target_q)
+        if not feedforward:
+            self.motion.reset()
+        self.motion.update(target_p, target_q, at)
+        self._build(x_bar, target_p, target_q, at)
+        self._prepared = _Preparation(at, target_p.copy(), target_q, feedforward)
+        return True
 
     def step(
         self,
@@ -485,6 +571,8 @@ class Mpc:
     ) -> MpcResult:
         """Command for measured state x (17) to track target_p (3) world and target_q (4) at now.
 
+        A matching preparation (``prepare``) leaves only the measured deviation to add and the
+        QP to solve; otherwise the whole QP is built here around x.
         overrun True judges this tick over its time budget whatever the solve took (it solves
         as always, then the fallback flies): a replay repeats the daemon clock's verdict so.
         feedforward False treats the target as at rest this tick: for targets defined relative
@@ -497,21 +585,30 @@ class Mpc:
         only for wrongly shaped arguments, which are programming errors.
         """
         start = time.perf_counter()
-        if not feedforward:
-            self.motion.reset()
-        x_bar = np.array(x, dtype=float)
-        target_p = np.asarray(target_p, dtype=float)
-        target_q = np.asarray(target_q, dtype=float)
-        if x_bar.shape != (STATE_DIM,) or target_p.shape != (3,) or target_q.shape != (4,):
-            raise ValueError("x, target_p and target_q must have shapes (17,), (3,) and (4,)")
+        x_meas, target_p, target_q = _arguments(x, target_p, target_q)
+        prepared, self._prepared = self._prepared, None
         n = self.n
         status, iterations, relinearized = "invalid input", 0, False
         fault: str | None = "mpc_failed"
-        if _usable(x_bar, target_p, target_q):
-            x_bar[Q] /= math.sqrt(x_bar[Q] @ x_bar[Q])
+        x_lin, used = x_meas, False
+        if _usable(x_meas, target_p, target_q):
+            x_meas[Q] /= math.sqrt(x_meas[Q] @ x_meas[Q])
             target_q = target_q / math.sqrt(target_q @ target_q)
             try:
-                relinearized = self._load(x_bar, target_p, target_q, now)
+                self.observer.update(x_meas, self._u_bar, now)  # also the rotors' thrust at now
+                used = prepared is not None and prepared.matches(
+                    target_p, target_q, now, feedforward
+                )
+                if used:
+                    self._feed_back(x_meas)
+                else:
+                    if not feedforward:
+                        self.motion.reset()
+                    if prepared is None:  # a stale preparation has already moved the target on
+                        self.motion.update(target_p, target_q, now)
+                    self._build(x_meas, target_p, target_q, now)
+                x_lin, relinearized = self._x_bar.copy(), self._refreshed
+                self._solver.update(q=self._q, l=self._l, u=self._u)
                 result = self._solver.solve(raise_error=False)
             except (osqp.OSQPException, ValueError) as error:
                 status = f"solver error {error!r}"
@@ -527,13 +624,13 @@ class Mpc:
             plan_u = self._u_bar
             u = np.clip(plan_u + w[0], self.u_min, self.u_max)
         else:
-            u = np.clip(self._fallback(x_bar, target_p, target_q), self.u_min, self.u_max)
+            u = np.clip(self._fallback(x_meas, target_p, target_q), self.u_min, self.u_max)
         if not all_finite(u):
             u, fault = self.model.hover_input(), "mpc_failed"
         plan = (
-            Plan(self.model, x_bar, plan_u, n, z, w)
+            Plan(self.model, x_meas, x_lin, plan_u, n, z, w)
             if fault is None
-            else Plan(self.model, x_bar, u, n, None, None)
+            else Plan(self.model, x_meas, x_meas, u, n, None, None)
         )
         self._u_bar = u
         return MpcResult(
@@ -546,21 +643,30 @@ class Mpc:
             disturbance=self._dist.copy(),
             iterations=iterations,
             relinearized=relinearized,
+            prepared=used,
         )
 
-    def _load(self, x_bar: Array, target_p: Array, target_q: Array, now: float) -> bool:
-        """Write this tick's QP data (and, if stale, the dynamics values); True if refreshed."""
-        u_bar, drift, observer = self._u_bar, self._drift, self.observer
-        observer.update(x_bar, u_bar, now)  # also the model's rates at x̄, the rotors' thrust
-        drift[:ERROR_DIM] = self.model.error_rate(x_bar, observer.rates)
+    def _build(self, x_bar: Array, target_p: Array, target_q: Array, at: float) -> None:
+        """Write the QP data for time at around x̄, z_0 = 0 (and, if stale, refresh the dynamics
+        values in the solver; the vectors are handed over at the tick).
+
+        The target's motion (``self.motion``) must already include target at at.
+        """
+        u_bar, drift = self._u_bar, self._drift
+        thrust = self._rotors
+        thrust[:] = self.observer.rotors_at(u_bar, at)
+        self._acting[THRUST] = thrust
+        self._acting[SERVO_CMD] = u_bar[SERVO_CMD]
+        drift[:ERROR_DIM] = self.model.error_rate(x_bar, self.model.dynamics(x_bar, self._acting))
         drift[_EVW] += self._dist
-        drift[ET] = self.model.rotor_rates(observer.rotor_thrust, u_bar)
-        refresh = self._stale(x_bar)
+        self._dist_built[:] = self._dist
+        drift[ET] = self.model.rotor_rates(thrust, u_bar)
+        refresh = self._stale(x_bar, thrust)
         if refresh:
-            self._relinearize(x_bar)
-        c_d = self._gamma @ drift
-        self._l_dyn[:] = c_d
-        self._u_dyn[:] = c_d
+            self._relinearize(x_bar, thrust)
+        np.dot(self._gamma, drift, out=self._c_d)
+        self._l_dyn[:] = self._c_d
+        self._u_dyn[:] = self._c_d
         np.subtract(self.u_min, u_bar, out=self._l_in[0])
         np.subtract(self.u_max, u_bar, out=self._u_in[0])
         self._l_in[1:] = self._l_in[0]
@@ -573,7 +679,6 @@ class Mpc:
         # The target moves on over the horizon at its own velocity and body rate. In the chart
         # around x̄ it sits at 2 vec(e), e = q̄* ∘ q_target (w >= 0 side), moving at
         # e_w omega + vec(e) × omega, and its body rate reads R(e) omega in x̄'s frame.
-        self.motion.update(target_p, target_q, now)
         turn = quat_mul(quat_conj(x_bar[Q]), target_q)
         turn *= math.copysign(1.0, turn[0])
         omega = self.motion.rate
@@ -587,17 +692,35 @@ class Mpc:
         np.multiply(self._stage_t, rate, out=self._q_z)
         self._q_z += ref
         self._q_z *= -self._wz
-        lag = self._wc * (u_bar[SERVO_CMD] - x_bar[S])  # weighed (a_cmd - a) at w = z = 0
+        lag = self._lag
+        np.subtract(u_bar[SERVO_CMD], x_bar[S], out=lag)
+        lag *= self._wc  # weighed (a_cmd - a) at w = z = 0
         self._q_z[:-1, ES] -= lag
         self._q_w[:, 4:] = lag
         self._q_w[:, :4] = self.cfg.w_thrust * (u_bar[THRUST] - hold.thrust)
-        if refresh:
-            self._solver.update(q=self._q, l=self._l, u=self._u, Ax=self._ax)
-        else:
-            self._solver.update(q=self._q, l=self._l, u=self._u)
-        return refresh
+        if refresh:  # the refactorization happens here; the vectors go in at the tick
+            self._solver.update(Ax=self._ax)
+        self._x_bar[:] = x_bar
+        self._refreshed = refresh
 
-    def _stale(self, x_bar: Array) -> bool:
+    def _feed_back(self, x: Array) -> None:
+        """Start the prepared QP from measured x: z_0 = x ⊟ x̄ (the rotors' thrust: the
+        observer's now minus the build's) enters the first dynamics row as Ad z_0 and the
+        first servo-lag term as (a_cmd - a_0); the observer's newest estimate corrects Gamma c.
+        """
+        z0 = self._z0
+        z0[:ERROR_DIM] = self.model.local(self._x_bar, x)
+        z0[ET] = self.observer.rotor_thrust - self._rotors
+        c_d = self._c_d + self._gamma_vw @ (self._dist - self._dist_built)
+        self._l_dyn[:] = c_d
+        self._u_dyn[:] = c_d
+        row = c_d + self._a_d @ z0
+        self._l_dyn[0] = row
+        self._u_dyn[0] = row
+        self._q_w[0, 4:] = self._lag - self._wc * z0[ES]
+        self._refreshed = False
+
+    def _stale(self, x_bar: Array, thrust: Array) -> bool:
         """True if the linearization point moved past relinearize_tolerance since the refresh.
 
         The measures are radians of attitude and of any servo, any thrust change relative to
@@ -611,18 +734,18 @@ class Mpc:
         moved = max(
             math.sqrt(turned @ turned),
             float(np.abs(x_bar[S] - lin[S]).max()),
-            float(np.abs(self.observer.rotor_thrust - self._lin_thrust).max()) / self._thrust_scale,
+            float(np.abs(thrust - self._lin_thrust).max()) / self._thrust_scale,
             float(np.abs(x_bar[W] - lin[W]).max()) * self.dt,
         )
         return moved > self.cfg.relinearize_tolerance
 
-    def _relinearize(self, x_bar: Array) -> None:
-        """Rebuild Ad, Bd and Gamma at (x̄, ū) and write them into the constraint values."""
-        thrust = self.observer.rotor_thrust
+    def _relinearize(self, x_bar: Array, thrust: Array) -> None:
+        """Rebuild Ad, Bd and Gamma at (x̄, ū, the rotors' thrust) into the constraint values."""
         a_e, b_e = self._jacobians(x_bar, self._u_bar, thrust)
-        a_d, self._gamma = discretize(a_e, self.dt)
+        self._a_d, self._gamma = discretize(a_e, self.dt)
+        self._gamma_vw = self._gamma[:, _EVW]
         b_d = self._gamma @ b_e
-        self._ax[self._ax_ad] = -a_d[self._ad_rc]
+        self._ax[self._ax_ad] = -self._a_d[self._ad_rc]
         self._ax[self._ax_bd] = -b_d[self._bd_rc]
         self._lin[:] = x_bar
         self._lin_thrust[:] = thrust
@@ -644,6 +767,16 @@ class Mpc:
         """The cascaded PD controller with static allocation: what flies when the QP cannot."""
         cmd = self._pd.command(x[P], x[V], x[Q], x[W], target_p, target_q)
         return np.concatenate((cmd.thrust, cmd.servo))
+
+
+def _arguments(x: Array, target_p: Array, target_q: Array) -> tuple[Array, Array, Array]:
+    """State (a copy), target position and attitude as float arrays; ValueError if misshapen."""
+    x_bar = np.array(x, dtype=float)
+    target_p = np.asarray(target_p, dtype=float)
+    target_q = np.asarray(target_q, dtype=float)
+    if x_bar.shape != (STATE_DIM,) or target_p.shape != (3,) or target_q.shape != (4,):
+        raise ValueError("x, target_p and target_q must have shapes (17,), (3,) and (4,)")
+    return x_bar, target_p, target_q
 
 
 def _usable(x: Array, target_p: Array, target_q: Array) -> bool:

@@ -30,7 +30,7 @@ from teleopd.links.ticker import every
 from teleopd.links.udp import Address, UdpEndpoint, bound_socket, open_endpoint
 from teleopd.plot import sim_figures
 from teleopd.scenario import Scenario, load_scenario
-from teleopd.sim.summary import docking, mode_sequence, tracking_rmse
+from teleopd.sim.summary import docking, mode_sequence, ridden_through, tracking_rmse
 from teleopd.sim.world import MOCAP_RATE_HZ, World
 
 log = logging.getLogger("teleopd.sim")
@@ -351,6 +351,7 @@ def summarize(
         "modes": modes,
         "expected_modes": expected,
         "modes_as_expected": modes == expected,
+        "failsafes_ridden_through": ridden_through(telemetry.statuses),
         "rmse": [asdict(r) for r in rmse],
         "docking": None if dock is None else asdict(dock),
         "final_robot_p_m": truth_p[-1].tolist() if len(truth_t) else None,
@@ -375,6 +376,11 @@ def print_summary(summary: dict[str, object], folder: Path) -> None:
     print(f"modes        {' -> '.join(summary['modes']) or '(none)'}")  # type: ignore[arg-type]
     expected_ok = "as expected" if summary["modes_as_expected"] else "expected"
     print(f"             {expected_ok}: {' -> '.join(summary['expected_modes'])}")  # type: ignore[arg-type]
+    if summary["failsafes_ridden_through"]:
+        print(
+            f"failsafe     {summary['failsafes_ridden_through']} brief robot-pose loss(es) "
+            "ridden through (back in the mode left; see daemon.log)"
+        )
     for row in summary["rmse"]:  # type: ignore[attr-defined]
         p = " ".join(f"{x * 1000:6.1f}" for x in row["position_m"])
         a = " ".join(f"{x:5.2f}" for x in row["attitude_deg"])

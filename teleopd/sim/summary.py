@@ -39,13 +39,36 @@ class Docking:
     angle_at_closest_deg: float
 
 
-def mode_sequence(statuses: Sequence[Status]) -> list[str]:
-    """The modes in the order they were entered, without repeats (the leading idle dropped)."""
+def _entered(statuses: Sequence[Status]) -> list[str]:
+    """Every mode in the order it was entered, without repeats."""
     modes: list[str] = []
     for status in statuses:
         if modes[-1:] != [status.mode]:
             modes.append(status.mode)
+    return modes
+
+
+def mode_sequence(statuses: Sequence[Status]) -> list[str]:
+    """The modes in the order they were entered, without repeats (the leading idle dropped); a
+    failsafe ridden through (back in the mode it left, a brief loss of the robot pose) is not a
+    change of mode, so it is left out (``ridden_through`` counts them)."""
+    modes: list[str] = []
+    for mode in _entered(statuses):
+        if modes[-2:] == [mode, "failsafe"]:
+            modes.pop()
+        else:
+            modes.append(mode)
     return modes[1:] if modes[:1] == ["idle"] else modes
+
+
+def ridden_through(statuses: Sequence[Status]) -> int:
+    """How many failsafes ended back in the mode they had left."""
+    modes = _entered(statuses)
+    return sum(
+        1
+        for before, mode, after in zip(modes, modes[1:], modes[2:], strict=False)
+        if mode == "failsafe" and before == after
+    )
 
 
 def _nearest(times: Array, t: float) -> int:
