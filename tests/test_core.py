@@ -157,10 +157,14 @@ class Rig:
 
     def engage(self) -> None:
         """Show the Operation gesture from now for 3 s, then relax: Operation is entered."""
-        self.gesture = "operation"
+        self.show("operation")
+        assert self.core.mode == "operation"
+
+    def show(self, gesture: str) -> None:
+        """Hold a gesture for 3 s (one tick more), then relax."""
+        self.gesture = gesture
         self.run(3.0 + DT)
         self.gesture = None
-        assert self.core.mode == "operation"
 
 
 # --- start, idle, engagement -----------------------------------------------------------------
@@ -329,9 +333,7 @@ def spherical_rig() -> Rig:
     """A rig in Spherical mode with the arm extended forward (0.45 m: r grows 0.01 per tick)."""
     rig = Rig()
     rig.engage()
-    rig.gesture = "spherical"
-    rig.run(3.0 + DT)
-    rig.gesture = None
+    rig.show("spherical")
     rig.hand_p = rig.shoulder_p + v(0.45, 0.0, 0.0)  # towards the robot, on its ray
     rig.run(0.5)
     assert rig.core.mode == "spherical"
@@ -534,9 +536,7 @@ def test_brief_robot_dropout_resumes_locking_on_its_locked_pose() -> None:
     """Locking after a dropout holds the pose it locked, not the robot's pose when found again."""
     rig = Rig()
     rig.engage()
-    rig.gesture = "locking"
-    rig.run(3.0 + DT)
-    rig.gesture = None
+    rig.show("locking")
     locked = rig.run(0.5)
     assert locked.mode == "locking"
     rig.robot_p = v(0.1, 0.05, 1.0)
