@@ -32,9 +32,10 @@ def recorded(name: str, factory: pytest.TempPathFactory) -> Path:
     test session: the run folder in the session's base temp is kept for the other tests.
 
     A second attempt is made if the first went otherwise: on a loaded machine the world's fake
-    Motive can stall past safety.resume_within_s (0.3 s), and the failsafe that follows ends
-    the mode (by design) and so the scripted session; a shorter stall is ridden through. The
-    second attempt's summary is what the assertion shows.
+    Motive can stall past the robot's 0.1 s timeout; the failsafe that follows ends the mode
+    (by design) and so the scripted session, or, under safety.resume_within_s (0.3 s), is
+    ridden through, which the tests here do not expect either (the plots would show two
+    Operation segments). The second attempt's summary is what the assertion shows.
     """
     for attempt in range(2):
         folder = factory.getbasetemp() / f"recorded-{name}-{attempt}"
@@ -52,7 +53,7 @@ def recorded(name: str, factory: pytest.TempPathFactory) -> Path:
             )
             asyncio.run(flight)
         summary = json.loads(summary_file.read_text())
-        if summary["completed"]:
+        if summary["completed"] and not summary["failsafes_ridden_through"]:
             return folder / FLIGHT_LOGS
     raise AssertionError(f"{name} did not fly as expected twice: {summary}")
 
