@@ -285,7 +285,6 @@ class Core:
         self._align_every_entry = config.modes.engage.align_every_entry
         self._failsafe = Failsafe(safety)
         self._resume = IDLE  # the mode a brief failsafe may return to
-        self._failsafe_t = 0.0  # when the failsafe was entered
         self._filter = SafetyFilter(safety, config.modes.rate_hz)
         self._watch = RobotWatch(safety)
         self._mode = IDLE
@@ -401,17 +400,16 @@ class Core:
         self._blocking = next((fault for fault in DISENGAGING if fault in faults), None)
         if ROBOT not in fresh:
             if self._mode != FAILSAFE:
-                self._failsafe.enter(self._filter.last, robot)
-                self._resume, self._failsafe_t = self._mode, now
+                self._failsafe.enter(self._filter.last, robot, now)
+                self._resume = self._mode
                 self._change(FAILSAFE, now, "robot_stale", events)
             if self._blocking is not None:
                 self._resume = IDLE  # a disengaging fault leaves every mode
         elif self._mode == FAILSAFE:
-            lasted_s = now - self._failsafe_t
             if (
                 self._resume != IDLE
                 and self._blocking is None
-                and self._failsafe.brief(lasted_s, robot.p)
+                and self._failsafe.brief(now, robot.p)
             ):
                 self._change(self._resume, now, "robot_resumed", events)
             else:

@@ -166,13 +166,15 @@ class Failsafe:
         self._hold: Pose = (np.zeros(3), IDENTITY_Q.copy())
         self._level: Pose = self._hold
         self._robot_t = 0.0
+        self._entered_t = 0.0
         self._levelled = False
 
-    def enter(self, hold: Pose, robot: PoseSample) -> None:
-        """Start holding ``hold``; ``robot`` is the last good robot pose."""
+    def enter(self, hold: Pose, robot: PoseSample, now: float) -> None:
+        """Start holding ``hold`` at now; ``robot`` is the last good robot pose."""
         self._hold = (hold[0].copy(), hold[1].copy())
         self._level = (robot.p.copy(), level_attitude(robot.q))
         self._robot_t = robot.t
+        self._entered_t = now
         self._levelled = False
 
     def target(self, now: float) -> tuple[Array, Array, bool]:
@@ -182,13 +184,14 @@ class Failsafe:
         p, q = self._level if level else self._hold
         return p.copy(), q.copy(), level
 
-    def brief(self, lasted_s: float, robot_p: Array) -> bool:
-        """Whether the mode left may carry on: the failsafe lasted at most ``resume_within_s``
-        (lasted_s, from entering it; 0 disables this), no target was the level hover, and the
-        robot, found again at robot_p, is within ``resume_max_drift_m`` of the target held."""
+    def brief(self, now: float, robot_p: Array) -> bool:
+        """Whether the mode left may carry on: at now the failsafe has lasted at most
+        ``resume_within_s`` since it was entered (0 disables this), no target was the level
+        hover, and the robot, found again at robot_p, is within ``resume_max_drift_m`` of the
+        target held."""
         return (
             self._resume_s > 0.0
-            and lasted_s <= self._resume_s + TIME_EPS_S
+            and now - self._entered_t <= self._resume_s + TIME_EPS_S
             and not self._levelled
             and _dist(robot_p, self._hold[0]) <= self._drift_m
         )

@@ -471,13 +471,19 @@ def test_failsafe_ignores_gestures_and_recovery_restarts_holds() -> None:
     rig.gesture = "operation"
     back = rig.tick()
     assert back.mode == "idle"
-    rig.run_until(back.t + 3.0)
-    assert rig.core.mode == "idle"
-    rig.tick()
-    assert rig.changes()[-1] == (round(back.t + 3.02, 9), "idle", "operation", "gesture")
+    assert_hold_restarted_at(rig, back, "operation")
 
 
 # --- a brief robot dropout is ridden through (resume_within_s 0.3, resume_max_drift_m 0.15) ---
+
+
+def assert_hold_restarted_at(rig: Rig, back: TickResult, wanted: str) -> None:
+    """The gesture shown throughout completes its hold 3.02 s after back, not before: the hold
+    restarted there."""
+    rig.run_until(back.t + 3.0)
+    assert rig.core.mode == back.mode
+    rig.tick()
+    assert rig.changes()[-1] == (round(back.t + 3.02, 9), back.mode, wanted, "gesture")
 
 
 def drop_robot(rig: Rig, ticks: int, how: str = "untracked") -> TickResult:
@@ -657,10 +663,7 @@ def test_a_resume_restarts_the_gesture_hold() -> None:
     drop_robot(rig, 5)
     back = rig.tick()
     assert back.mode == "operation"
-    rig.run_until(back.t + 3.0)
-    assert rig.core.mode == "operation"
-    rig.tick()
-    assert rig.changes()[-1] == (round(back.t + 3.02, 9), "operation", "locking", "gesture")
+    assert_hold_restarted_at(rig, back, "locking")
 
 
 @pytest.mark.parametrize(

@@ -143,7 +143,7 @@ def test_failsafe_ladder() -> None:
     """Hold the last target; past level_hover_after_s (0.5 s) hover level where the robot was."""
     fs = Failsafe(SAFETY)
     tilted = euler_to_quat(0.2, 0.1, 1.0)
-    fs.enter((v(1.0, 1.0, 1.0), UNIT_Q), sample(p=(1.2, 1.0, 0.9), q=tilted, t=10.0))
+    fs.enter((v(1.0, 1.0, 1.0), UNIT_Q), sample(p=(1.2, 1.0, 0.9), q=tilted, t=10.0), 10.1)
     p, q, level = fs.target(10.3)
     assert (p.tolist(), q.tolist(), level) == ([1.0, 1.0, 1.0], UNIT_Q.tolist(), False)
     p, q, level = fs.target(10.51)  # robot pose 0.51 s old

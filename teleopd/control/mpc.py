@@ -385,7 +385,6 @@ class Mpc:
         self._drift = np.zeros(NE)
         self._c_d = np.zeros(NE)  # the affine term Gamma c of every dynamics row
         self._fresh = False  # Ad, Bd have been built at least once
-        self._refreshed = False  # the last build refreshed them
         self._x_bar = np.zeros(STATE_DIM)  # the state the QP was built around
         self._rotors = np.zeros(4)  # the rotors' thrust at the build's time
         self._acting = np.zeros(INPUT_DIM)  # that thrust and the servo command
@@ -549,10 +548,10 @@ class Mpc:
         """
         x_bar, target_p, target_q = _arguments(x, target_p, target_q)
         self._prepared = None
-        if not _usable(x_bar, target_p, target_q):
+        unit_q = _normalised(x_bar, target_p, target_q)
+        if unit_q is None:
             return False
-        x_bar[Q] /= math.sqrt(x_bar[Q] @ x_bar[Q])
-        target_q = target_q / math.sqrt(target_q @ target_q)
+        target_q = unit_q
         if not feedforward:
             self.motion.reset()
         self.motion.update(target_p, target_q, at)
@@ -591,9 +590,9 @@ class Mpc:
         status, iterations, relinearized = "invalid input", 0, False
         fault: str | None = "mpc_failed"
         x_lin, used = x_meas, False
-        if _usable(x_meas, target_p, target_q):
-            x_meas[Q] /= math.sqrt(x_meas[Q] @ x_meas[Q])
-            target_q = target_q / math.sqrt(target_q @ target_q)
+        unit_q = _normalised(x_meas, target_p, target_q)
+        if unit_q is not None:
+            target_q = unit_q
             try:
                 self.observer.update(x_meas, self._u_bar, now)  # also the rotors' thrust at now
                 used = prepared is not None and prepared.matches(
@@ -606,8 +605,8 @@ class Mpc:
                         self.motion.reset()
                     if prepared is None:  # a stale preparation has already moved the target on
                         self.motion.update(target_p, target_q, now)
-                    self._build(x_meas, target_p, target_q, now)
-                x_lin, relinearized = self._x_bar.copy(), self._refreshed
+                    relinearized = self._build(x_meas, target_p, target_q, now)
+                x_lin = self._x_bar.copy()
                 self._solver.update(q=self._q, l=self._l, u=self._u)
                 result = self._solver.solve(raise_error=False)
             except (osqp.OSQPException, ValueError) as error:
@@ -646,9 +645,9 @@ class Mpc:
             prepared=used,
         )
 
-    def _build(self, x_bar: Array, target_p: Array, target_q: Array, at: float) -> None:
+    def _build(self, x_bar: Array, target_p: Array, target_q: Array, at: float) -> bool:
         """Write the QP data for time at around x̄, z_0 = 0 (and, if stale, refresh the dynamics
-        values in the solver; the vectors are handed over at the tick).
+        values in the solver; the vectors are handed over at the tick); True if refreshed.
 
         The target's motion (``self.motion``) must already include target at at.
         """
@@ -701,7 +700,7 @@ class Mpc:
         if refresh:  # the refactorization happens here; the vectors go in at the tick
             self._solver.update(Ax=self._ax)
         self._x_bar[:] = x_bar
-        self._refreshed = refresh
+        return refresh
 
     def _feed_back(self, x: Array) -> None:
         """Start the prepared QP from measured x: z_0 = x ⊟ x̄ (the rotors' thrust: the
@@ -718,7 +717,6 @@ class Mpc:
         self._l_dyn[0] = row
         self._u_dyn[0] = row
         self._q_w[0, 4:] = self._lag - self._wc * z0[ES]
-        self._refreshed = False
 
     def _stale(self, x_bar: Array, thrust: Array) -> bool:
         """True if the linearization point moved past relinearize_tolerance since the refresh.
@@ -779,10 +777,15 @@ def _arguments(x: Array, target_p: Array, target_q: Array) -> tuple[Array, Array
     return x_bar, target_p, target_q
 
 
-def _usable(x: Array, target_p: Array, target_q: Array) -> bool:
-    """True if state and target are finite and hold quaternions that can be normalised."""
+def _normalised(x: Array, target_p: Array, target_q: Array) -> Array | None:
+    """If state and target are finite and hold quaternions that can be normalised: x's
+    normalised in place and target_q's unit copy returned; else None."""
     # One sum is finite only if every term is (finite values so huge that it overflows are
     # unusable too).
     if not math.isfinite(float(x.sum() + target_p.sum() + target_q.sum())):
-        return False
-    return bool(x[Q] @ x[Q] > 0.25 and target_q @ target_q > 0.25)
+        return None
+    if not (x[Q] @ x[Q] > 0.25 and target_q @ target_q > 0.25):
+        return None
+    x[Q] /= math.sqrt(x[Q] @ x[Q])
+    unit_q: Array = target_q / math.sqrt(target_q @ target_q)
+    return unit_q
