@@ -24,6 +24,7 @@
 # else pymavlink refuses) and parser_error (pymavlink raised: a last-resort guard, never seen in
 # fuzzing).
 
+import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -432,18 +433,21 @@ class ImuDecoder:
         q_ned_frd: Sequence[float] | None,
     ) -> ImuSample | None:
         """Check, convert to ENU/FLU and time-stamp one sample; None (counted) if rejected."""
-        values = np.array([*rates_frd, *(q_ned_frd or ())], dtype=float)
-        if not all_finite(values):
+        # Checked on Python floats rather than numpy's reductions on 7 values: with the quaternion
+        # functions written on floats too, decode went from 14.9 to 7.8 µs here (100 Hz and more).
+        rates = [float(r) for r in rates_frd]
+        attitude = [float(c) for c in q_ned_frd] if q_ned_frd is not None else []
+        if not all(map(math.isfinite, rates + attitude)):
             self.rejections["non_finite"] += 1
             return None
-        if np.max(np.abs(values[:3])) > MAX_BODY_RATE_RAD_S:
+        if max(map(abs, rates)) > MAX_BODY_RATE_RAD_S:
             self.rejections["implausible_rate"] += 1
             return None
         q = None
         if q_ned_frd is not None:
-            if not is_unit_quat(values[3:]):
+            if not is_unit_quat(attitude):
                 self.rejections["non_unit_quaternion"] += 1
                 return None
-            q = quat_ned_frd_to_enu_flu(values[3:])
+            q = quat_ned_frd_to_enu_flu(attitude)
         t = self._clocks[kind].local(remote_s, now)
-        return ImuSample(t=t, q=q, omega=rates_frd_flu(values[:3]))
+        return ImuSample(t=t, q=q, omega=rates_frd_flu(rates))

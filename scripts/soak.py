@@ -10,10 +10,15 @@ idle. Reported at the end (and written to the run folder as soak.json):
 - every fault raised, with how often and when first and last (from telemetry), and every
   warning or error line of the daemon's log.
 
-Exit 1 if the daemon died, the modes were not as expected (a failsafe, say), more than 0.1 % of
-the control ticks were missed, or memory grew by more than ``--max-growth-mb``. Faults that do
-not change the mode (mpc_overrun: one tick flown by the fallback; blind_level_hover: a tick
-without a fresh estimate) are reported, not failed: on a loaded machine they happen.
+Exit 1 if the daemon died, the modes were not as expected (a failsafe, say), more control ticks
+were missed than the goal allows, or memory grew by more than ``--max-growth-mb``. The goal is
+99.9 % of ticks on time over 10 minutes, so the budget is 0.1 % of the run's ticks, and at
+least the 60 of a 10-minute run: a shorter run with more misses than that fails every 10
+minutes that contain it, one with fewer fails none by itself. (A 2-minute CI soak would
+otherwise fail on one 150 ms stall of the whole VM, which this machine has, 15 ticks.)
+Faults that do not change the mode (mpc_overrun: one tick flown by the fallback;
+blind_level_hover: a tick without a fresh estimate) are reported, not failed: on a loaded
+machine they happen.
 
     .venv/bin/python scripts/soak.py --minutes 10 --out runs/soak
 """
@@ -92,6 +97,10 @@ hand_m = [0.3, 0.0, -0.1]
 """
 STARTUP_S = 5.0
 """Faults in the first seconds (no robot pose yet, the links coming up) are expected."""
+MISSED_TICKS_ALLOWED = 1e-3
+"""The goal: at most 0.1 % of the control ticks missed ..."""
+GOAL_WINDOW_TICKS = 10 * 60 * 100
+"""... over 10 minutes at 100 Hz."""
 
 
 def rss_mb(pid: int) -> float:
@@ -189,8 +198,9 @@ def verdict(report: dict[str, Any], max_growth_mb: float) -> list[str]:
     if not report["modes_as_expected"]:
         problems.append("modes not as expected")
     ticks = report["control_ticks"] or 0
-    if report["missed_ticks"] is None or report["missed_ticks"] > 1e-3 * ticks:
-        problems.append(f"missed ticks {report['missed_ticks']} of {ticks}")
+    budget = MISSED_TICKS_ALLOWED * max(ticks, GOAL_WINDOW_TICKS)
+    if report["missed_ticks"] is None or report["missed_ticks"] > budget:
+        problems.append(f"missed ticks {report['missed_ticks']} of {ticks} (budget {budget:.0f})")
     growth = report["rss_mb"]["end"] - report["rss_mb"]["start"]
     if growth > max_growth_mb:
         problems.append(f"memory grew {growth:.1f} MiB")

@@ -62,9 +62,10 @@ from teleopd.geometry import (
 Array = NDArray[np.float64]
 Outcome = Literal["fused", "outlier", "reacquired", "restarted"]  # what an update did
 _VALUE, _RATE, _RATE2 = 0, 1, 2
-# Process noise of a white rate'' of density psd over dt: psd * dt**_Q_POWERS / _Q_DIVISORS.
-_Q_POWERS = np.array([[5, 4, 3], [4, 3, 2], [3, 2, 1]])
-_Q_DIVISORS = np.array([[20.0, 8.0, 6.0], [8.0, 3.0, 2.0], [6.0, 2.0, 1.0]])
+# A filter's covariance [[a, b, c], [b, e, f], [c, f, i]] is kept as the six Python floats
+# (a, b, c, e, f, i), and its propagation and updates are written out on them: a third of the
+# time of the numpy calls on 3x3 matrices (this runs on every mocap frame and IMU sample).
+Covariance = tuple[float, float, float, float, float, float]
 
 
 @dataclass(frozen=True)
@@ -109,7 +110,7 @@ class _KinematicFilter:
     ) -> None:
         """A filter driven by white rate'' of density psd, with |rate'| <= max_rate_change."""
         self.x = np.zeros((3, 3))  # rows: value, rate, rate'; one column per axis
-        self.cov = np.zeros((3, 3))
+        self.cov: Covariance = (0.0,) * 6
         self.offset = np.zeros(3)  # measured minus fused value: a believed jump being slewed out
         self.since_agreed_s = 0.0  # from the newest value measurement that agreed to the newest
         self._max_rate_change = max_rate_change
@@ -117,33 +118,55 @@ class _KinematicFilter:
         self._gate_sigma = gate_sigma
         self._reacquire = reacquire
         self._restart_after_s = restart_after_s
-        self._start_cov = np.diag([start_std[0] ** 2, start_std[1] ** 2, max_rate_change**2])
+        self._start_cov: Covariance = (
+            start_std[0] ** 2,
+            0.0,
+            0.0,
+            start_std[1] ** 2,
+            0.0,
+            max_rate_change**2,
+        )
         self._outliers = 0  # value outliers in a row (a believed one included)
         self._probation = 0  # value measurements still to agree after a believed jump or restart
         self._rate_outliers = 0  # rate outliers in a row
         self._innovation = np.empty(3)
         self._gain = np.empty(3)
         self._transition = np.eye(3)
-        self._noise = np.empty((3, 3))
-        self._q_factors = psd / _Q_DIVISORS
+        self._psd = psd
 
     def start(self, value: Array) -> None:
         """Begin at value, at rest, with the start variances (rate' anywhere within its bound)."""
         self.x[:] = 0.0
         self.x[_VALUE] = value
-        self.cov[:] = self._start_cov
+        self.cov = self._start_cov
         self.offset[:] = 0.0
         self.since_agreed_s = 0.0
         self._outliers = self._probation = self._rate_outliers = 0
 
     def propagate(self, dt: float) -> None:
-        """Advance dt seconds with constant rate'; the covariance grows with the process noise."""
+        """Advance dt seconds with constant rate'; the covariance grows with the process noise.
+
+        P <- F P F' + Q, F = [[1, dt, h], [0, 1, dt], [0, 0, 1]] with h = dt^2 / 2, and Q the
+        noise of a white rate'' of density psd: psd * [[dt^5/20, dt^4/8, dt^3/6], [., dt^3/3,
+        dt^2/2], [., ., dt]].
+        """
+        h = 0.5 * dt * dt
         self._transition[0, 1] = self._transition[1, 2] = dt
-        self._transition[0, 2] = 0.5 * dt * dt
-        np.power(dt, _Q_POWERS, out=self._noise)
-        self._noise *= self._q_factors
+        self._transition[0, 2] = h
         self.x[:] = self._transition @ self.x
-        self.cov[:] = self._transition @ self.cov @ self._transition.T + self._noise
+        a, b, c, e, f, i = self.cov
+        r0, r1, r2 = a + dt * b + h * c, b + dt * e + h * f, c + dt * f + h * i  # row 0 of F P
+        r11, r12 = e + dt * f, f + dt * i  # row 1 of F P, past its first column
+        psd, d2 = self._psd, dt * dt
+        d3 = d2 * dt
+        self.cov = (
+            r0 + dt * r1 + h * r2 + psd * d3 * d2 / 20.0,
+            r1 + dt * r2 + psd * d2 * d2 / 8.0,
+            r2 + psd * d3 / 6.0,
+            r11 + dt * r12 + psd * d3 / 3.0,
+            r12 + psd * d2 / 2.0,
+            i + psd * dt,
+        )
 
     def extrapolate(self, dt: float) -> tuple[Array, Array]:
         """Value and rate dt seconds ahead at constant rate' (the filter is unchanged)."""
@@ -165,7 +188,7 @@ class _KinematicFilter:
             step = min(1.0, self._slew * interval / offset) * self.offset
             self.x[_VALUE] += step
             self.offset -= step
-        s = self.cov[_VALUE, _VALUE] + variance
+        s = self.cov[0] + variance
         size = norm(innovation)
         if size <= self._gate_sigma * math.sqrt(s) + self._max_rate_change * interval**2:
             self._fuse(_VALUE, innovation, size, s, interval)
@@ -190,7 +213,7 @@ class _KinematicFilter:
         Past ``reacquire`` outliers in a row the data is believed again: fused (within the rate
         bound unless on probation) until within one standard deviation.
         """
-        s = self.cov[_RATE, _RATE] + variance
+        s = self.cov[3] + variance
         size = norm(innovation)
         sigmas = 1.0 if self._rate_outliers > self._reacquire else self._gate_sigma
         if size <= sigmas * math.sqrt(s) + 2.0 * self._max_rate_change * interval:
@@ -210,16 +233,19 @@ class _KinematicFilter:
     def _fuse(self, row: int, innovation: Array, size: float, s: float, interval: float) -> None:
         """Kalman update of one row, scaled down to move the rate by at most its bound over the
         interval (unbounded on probation: the rates are in doubt then, and the estimate invalid)."""
-        np.divide(self.cov[:, row], s, out=self._gain)
-        rate_step = self._gain[_RATE] * size
+        a, b, c, e, f, i = self.cov
+        k0, k1, k2 = (a, b, c) if row == _VALUE else (b, e, f)  # the covariance's column row
+        g0, g1, g2 = k0 / s, k1 / s, k2 / s  # the Kalman gain
+        rate_step = g1 * size
         limit = self._max_rate_change * interval
         scale = limit / rate_step if rate_step > limit and not self._probation else 1.0
+        self._gain[:] = (g0, g1, g2)
         self.x += self._gain[:, None] * (scale * innovation)  # np.outer's product, in place
         rate2 = norm(self.x[_RATE2])
         if rate2 > self._max_rate_change:
             self.x[_RATE2] *= self._max_rate_change / rate2
-        self.cov -= self._gain[:, None] * self.cov[row]
-        self.cov[:] = 0.5 * (self.cov + self.cov.T)
+        # P <- P - g k': each entry once, so it stays symmetric
+        self.cov = (a - g0 * k0, b - g0 * k1, c - g0 * k2, e - g1 * k1, f - g1 * k2, i - g2 * k2)
 
 
 class Estimator:

@@ -15,19 +15,20 @@ Array = NDArray[np.float64]
 
 IDENTITY_Q: Array = np.array([1.0, 0.0, 0.0, 0.0])
 
-# Motive Y-up -> world Z-up is a +90 degree rotation about x: (x, y, z) -> (x, -z, y).
-YUP_TO_ZUP: Array = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 # ENU <-> NED swaps x and y and flips z; the same matrix both ways.
 ENU_NED: Array = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 # World ENU -> NED as a quaternion, and body FLU -> FRD (pi about x), as mavros defines them.
 _NED_FROM_ENU_Q: Array = np.array([0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0])
 _FRD_FROM_FLU_Q: Array = np.array([0.0, 1.0, 0.0, 0.0])
+_ENU_FROM_NED_Q: Array = _NED_FROM_ENU_Q * (1.0, -1.0, -1.0, -1.0)  # the conjugates
+_FLU_FROM_FRD_Q: Array = _FRD_FROM_FLU_Q * (1.0, -1.0, -1.0, -1.0)
 _FLU_FRD_RATES: Array = np.array([1.0, -1.0, -1.0])
 
 
 def norm(v: Array) -> float:
-    """Euclidean length of a small vector (a third of np.linalg.norm's time on 3 or 4 floats)."""
-    return math.sqrt(float(v @ v))
+    """Euclidean length of a small vector: math.hypot on its floats, 0.14 µs on 3 floats here
+    against 0.72 µs for sqrt(v @ v) and 2 µs for np.linalg.norm (inf if any component is)."""
+    return math.hypot(*v.tolist())
 
 
 def all_finite(v: ArrayLike) -> bool:
@@ -37,7 +38,9 @@ def all_finite(v: ArrayLike) -> bool:
 
 
 def _floats(v: ArrayLike) -> list[float]:
-    """The components as Python floats: unpacking those is 3x faster than unpacking numpy's."""
+    """The components as Python floats: unpacking those is 3x faster than unpacking numpy's,
+    and the quaternion functions written on them take a third of the time of numpy's calls on
+    4 floats (quat_exp 3.3 -> 1.0 µs, quat_normalize 2.1 -> 0.7 µs here)."""
     return np.asarray(v, dtype=float).tolist()
 
 
@@ -63,12 +66,13 @@ def quat_conj(q: ArrayLike) -> Array:
 
 def quat_normalize(q: ArrayLike) -> Array:
     """Unit quaternion with non-negative w; raises ValueError for a zero or non-finite input."""
-    q = np.asarray(q, dtype=float)
-    n = norm(q)
+    w, x, y, z = components = _floats(q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
     if not math.isfinite(n) or n < 1e-9:
-        raise ValueError(f"cannot normalise quaternion {q.tolist()}")
-    q = q / n
-    return -q if q[0] < 0.0 else q
+        raise ValueError(f"cannot normalise quaternion {components}")
+    if w < 0.0:
+        n = -n
+    return np.array((w / n, x / n, y / n, z / n))
 
 
 def is_unit_quat(q: ArrayLike, tol: float = 1e-3) -> bool:
@@ -130,21 +134,23 @@ def quat_from_axis_angle(axis: ArrayLike, angle_rad: float) -> Array:
     return np.concatenate(([math.cos(half)], math.sin(half) * unit))
 
 
-def quat_exp(rotation: Array) -> Array:
+def quat_exp(rotation: ArrayLike) -> Array:
     """Unit quaternion of a rotation vector (axis × angle, rad)."""
-    angle = norm(rotation)
+    x, y, z = _floats(rotation)
+    angle = math.sqrt(x * x + y * y + z * z)
     half = 0.5 * angle
     scale = 0.5 if angle < 1e-12 else math.sin(half) / angle
-    return np.concatenate(([math.cos(half)], scale * rotation))
+    return np.array((math.cos(half), scale * x, scale * y, scale * z))
 
 
-def quat_log(q: Array) -> Array:
+def quat_log(q: ArrayLike) -> Array:
     """Rotation vector (axis × angle in [0, π], rad) of a unit quaternion, the short way round."""
-    w, v = (q[0], q[1:]) if q[0] >= 0.0 else (-q[0], -q[1:])
-    sin_half = norm(v)
-    if sin_half < 1e-12:
-        return 2.0 * v
-    return (2.0 * math.atan2(sin_half, w) / sin_half) * v
+    w, x, y, z = _floats(q)
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    sin_half = math.sqrt(x * x + y * y + z * z)
+    scale = 2.0 if sin_half < 1e-12 else 2.0 * math.atan2(sin_half, w) / sin_half
+    return np.array((scale * x, scale * y, scale * z))
 
 
 def quat_to_euler(q: ArrayLike) -> Array:
@@ -172,31 +178,35 @@ def euler_to_quat(roll: float, pitch: float, yaw: float) -> Array:
     return quat_normalize(quat_mul(qz, quat_mul(qy, qx)))
 
 
-def _remap(
-    position: ArrayLike, quaternion: ArrayLike, up_axis: str, matrix: Array
+def _quarter_turn_about_x(
+    position: ArrayLike, quaternion: ArrayLike, up_axis: str, sign: float
 ) -> tuple[Array, Array]:
-    """Rotate a pose's position and quaternion vector part by matrix when up_axis is "y"."""
-    p = np.asarray(position, dtype=float)
-    q = np.asarray(quaternion, dtype=float)
-    if up_axis == "z":
-        return p.copy(), q.copy()
-    if up_axis != "y":
+    """Rotate a pose by sign × 90° about x when up_axis is "y": (x, y, z) -> (x, -sz, sy).
+
+    Written out on the components rather than as matrix products: it runs on every rigid body
+    of every frame, and took 1.6 µs a pose here against 5.6 µs for the products.
+    """
+    if up_axis not in ("y", "z"):
         raise ValueError(f"up_axis must be 'y' or 'z', not {up_axis!r}")
-    return matrix @ p, np.concatenate(([q[0]], matrix @ q[1:]))
+    x, y, z = _floats(position)
+    w, qx, qy, qz = _floats(quaternion)
+    if up_axis == "z":
+        return np.array((x, y, z)), np.array((w, qx, qy, qz))
+    return np.array((x, -sign * z, sign * y)), np.array((w, qx, -sign * qz, sign * qy))
 
 
 def motive_to_world(
     position: ArrayLike, quaternion: ArrayLike, up_axis: str
 ) -> tuple[Array, Array]:
     """Map a Motive pose into the Z-up world frame; "y" rotates +90° about x, "z" passes through."""
-    return _remap(position, quaternion, up_axis, YUP_TO_ZUP)
+    return _quarter_turn_about_x(position, quaternion, up_axis, 1.0)
 
 
 def world_to_motive(
     position: ArrayLike, quaternion: ArrayLike, up_axis: str
 ) -> tuple[Array, Array]:
     """Map a world (Z-up) pose into Motive's streamed frame: the inverse of motive_to_world."""
-    return _remap(position, quaternion, up_axis, YUP_TO_ZUP.T)
+    return _quarter_turn_about_x(position, quaternion, up_axis, -1.0)
 
 
 def enu_ned(v: ArrayLike) -> Array:
@@ -211,8 +221,7 @@ def quat_enu_flu_to_ned_frd(q: ArrayLike) -> Array:
 
 def quat_ned_frd_to_enu_flu(q: ArrayLike) -> Array:
     """Attitude of an FRD body in NED (MAVLink) -> attitude of the FLU body in ENU."""
-    inner = quat_mul(q, quat_conj(_FRD_FROM_FLU_Q))
-    return quat_normalize(quat_mul(quat_conj(_NED_FROM_ENU_Q), inner))
+    return quat_normalize(quat_mul(_ENU_FROM_NED_Q, quat_mul(q, _FLU_FROM_FRD_Q)))
 
 
 def rates_frd_flu(rates: ArrayLike) -> Array:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import os
 import signal
 import time
 from contextlib import AbstractAsyncContextManager
@@ -21,6 +22,7 @@ import pytest
 from teleopd.config import Config
 from teleopd.geometry import quat_error_angle
 from teleopd.recording import load_session
+from teleopd.sim import scheduling
 from teleopd.sim.runner import FLIGHT_LOGS, SimSession, sim_session
 from tests.simulated import loopback_config, scenario
 
@@ -69,6 +71,35 @@ async def _follow(config: Config, folder: Path, **options: object) -> dict[str, 
         "exit": session.process.returncode if session.process else None,
         "robot_q": session.world.truth().q,
     }
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="no scheduling policies here")
+def test_the_world_yields_to_the_daemon_which_runs_as_normal(tmp_path: Path) -> None:
+    """In a session the world's thread is SCHED_BATCH, so a datagram that wakes it never
+    preempts the daemon (teleopd.sim.scheduling), and the daemon it spawned is SCHED_OTHER;
+    after the session the caller's own policy is back."""
+    before = os.sched_getscheduler(0)
+
+    async def run() -> tuple[int, int]:
+        async with _session(loopback_config(), tmp_path, "operation_follow") as session:
+            await session.telemetry.wait_for(lambda s: True, timeout_s=15.0)
+            assert session.process is not None
+            return os.sched_getscheduler(0), os.sched_getscheduler(session.process.pid)
+
+    world, daemon = asyncio.run(run())
+    assert (world, daemon) == (os.SCHED_BATCH, os.SCHED_OTHER)
+    assert os.sched_getscheduler(0) == before
+
+
+def test_an_unknown_scheduling_policy_leaves_the_thread_as_it_was() -> None:
+    """No such policy on this platform: the block runs, nothing raised."""
+    before = os.sched_getscheduler(0) if hasattr(os, "sched_getscheduler") else None
+    ran = False
+    with scheduling.scheduled_as("SCHED_NO_SUCH_POLICY"):
+        ran = True
+    assert ran
+    if before is not None:
+        assert os.sched_getscheduler(0) == before
 
 
 @pytest.mark.parametrize(

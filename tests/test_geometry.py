@@ -129,6 +129,16 @@ def test_all_finite_agrees_with_numpy(values: list[float]) -> None:
 
 
 @given(st.lists(st.floats(-1e150, 1e150), min_size=3, max_size=4))
-def test_norm_is_numpys_bit_for_bit(values: list[float]) -> None:
+def test_norm_agrees_with_numpys_to_rounding(values: list[float]) -> None:
+    """As np.linalg.norm, scaled so that its squares neither overflow nor underflow."""
     v = np.array(values)
-    assert g.norm(v) == float(np.linalg.norm(v))
+    scale = float(np.abs(v).max())
+    expected = scale * float(np.linalg.norm(v / scale)) if scale > 0.0 else 0.0
+    assert g.norm(v) == pytest.approx(expected, rel=1e-15, abs=0.0)
+
+
+def test_norm_of_huge_or_non_finite_components() -> None:
+    """No overflow where the squares would; NaN and inf are not finite lengths."""
+    assert g.norm(np.array([3e200, 4e200, 0.0])) == pytest.approx(5e200, rel=1e-15)
+    assert math.isnan(g.norm(np.array([math.nan, 1.0, 0.0])))
+    assert g.norm(np.array([math.inf, 1.0, 0.0])) == math.inf

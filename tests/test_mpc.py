@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from types import SimpleNamespace
 
 import numpy as np
 import osqp
@@ -14,6 +13,7 @@ from teleopd.config import MpcConfig, RobotConfig
 from teleopd.control.allocation import PdController
 from teleopd.control.model import RobotModel, discretize
 from teleopd.control.mpc import Mpc, MpcResult, TargetMotion
+from teleopd.control.qp import QpResult
 from teleopd.geometry import IDENTITY_Q, quat_error_angle, quat_from_axis_angle
 
 ROBOT = RobotConfig()
@@ -154,19 +154,38 @@ def test_unconverged_solve_flies_the_fallback() -> None:
 
 def test_failed_solver_status_flies_the_fallback(monkeypatch: pytest.MonkeyPatch) -> None:
     mpc = Mpc(ROBOT, CFG)
-    failed = SimpleNamespace(
-        x=np.full(mpc.nvar, np.nan),
-        info=SimpleNamespace(
-            status="primal infeasible",
-            status_val=osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
-            iter=7,
-        ),
+    failed = QpResult(
+        "primal infeasible", osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, 7, np.full(mpc.nvar, np.nan)
     )
-    monkeypatch.setattr(mpc._solver, "solve", lambda raise_error: failed)
+    monkeypatch.setattr(mpc._solver, "solve", lambda: failed)
     x, target = mpc.model.hover_state(np.zeros(3)), np.array([0.0, 0.5, 0.0])
     result = mpc.step(x, target, IDENTITY_Q, 0.0)
     assert_fallback(result, "mpc_failed", x, target)
     assert np.all(np.isfinite(result.predicted_x)) and np.all(np.isfinite(result.predicted_u))
+
+
+def test_a_refused_dynamics_refresh_flies_the_fallback_and_is_retried(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    mpc = Mpc(ROBOT, CFG)
+    x, target = mpc.model.hover_state(np.zeros(3)), np.zeros(3)
+    assert mpc.step(x, target, IDENTITY_Q, 0.0).fault is None
+    tilted = x.copy()
+    tilted[6:10] = quat_from_axis_angle((1.0, 0.0, 0.0), 0.1)  # past relinearize_tolerance
+    accept = mpc._solver.update_a
+
+    def refuse(ax: np.ndarray) -> None:
+        raise osqp.OSQPException(1)
+
+    monkeypatch.setattr(mpc._solver, "update_a", refuse)
+    assert not mpc.prepare(tilted, target, IDENTITY_Q, 0.01)
+    result = mpc.step(tilted, target, IDENTITY_Q, 0.01)
+    assert result.status.startswith("solver error")
+    assert_fallback(result, "mpc_failed", tilted, target)
+    monkeypatch.setattr(mpc._solver, "update_a", accept)
+    # Back at the last accepted linearization point, yet OSQP's matrix is the refused one.
+    result = mpc.step(x, target, IDENTITY_Q, 0.02)
+    assert result.relinearized and result.fault is None
 
 
 def test_overrun_flies_the_fallback() -> None:

@@ -98,3 +98,4 @@ def test_unit_file_is_hardened() -> None:
     assert service["CapabilityBoundingSet"] == ""
     assert set(service["RestrictAddressFamilies"].split()) == {"AF_INET", "AF_INET6", "AF_UNIX"}
     assert "teleopd run --config" in service["ExecStart"]
+    assert int(service["Nice"]) < 0  # ahead of the machine's other processes

@@ -78,6 +78,7 @@ from teleopd.control.model import (
     cross3,
     discretize,
 )
+from teleopd.control.qp import QpSolver
 from teleopd.geometry import all_finite, quat_conj, quat_mul, quat_to_matrix
 
 Index = NDArray[np.intp]
@@ -502,8 +503,7 @@ class Mpc:
         self._ref = np.zeros(NE)  # z the stages are weighed against at t = 0 ...
         self._ref_rate = np.zeros(NE)  # ... and its rate over the horizon (p and dtheta)
         self._stage_t = self.dt * np.arange(1.0, n + 1.0)[:, None]  # time of z_1..z_N
-        self._solver = osqp.OSQP()
-        self._solver.setup(
+        self._solver = QpSolver(
             p_mat,
             self._q,
             a_mat,
@@ -544,7 +544,8 @@ class Mpc:
         The preparation phase of a real-time iteration: everything but the measurement is
         written now, between ticks, so that the tick (``step`` with the same target and
         feedforward, within ``PREPARED_WITHIN_S`` of at) only adds the measured deviation from
-        x and solves. False (nothing prepared) if x or the target is unusable.
+        x and solves. False (nothing prepared) if x or the target is unusable, or OSQP refused
+        the refreshed dynamics.
         """
         x_bar, target_p, target_q = _arguments(x, target_p, target_q)
         self._prepared = None
@@ -555,7 +556,10 @@ class Mpc:
         if not feedforward:
             self.motion.reset()
         self.motion.update(target_p, target_q, at)
-        self._build(x_bar, target_p, target_q, at)
+        try:
+            self._build(x_bar, target_p, target_q, at)
+        except osqp.OSQPException:
+            return False  # OSQP refused the new dynamics: the tick builds (and retries) its own
         self._prepared = _Preparation(at, target_p.copy(), target_q, feedforward)
         return True
 
@@ -607,17 +611,17 @@ class Mpc:
                         self.motion.update(target_p, target_q, now)
                     relinearized = self._build(x_meas, target_p, target_q, now)
                 x_lin = self._x_bar.copy()
-                self._solver.update(q=self._q, l=self._l, u=self._u)
-                result = self._solver.solve(raise_error=False)
+                self._solver.update(self._q, self._l, self._u)
+                result = self._solver.solve()
             except (osqp.OSQPException, ValueError) as error:
                 status = f"solver error {error!r}"
             else:
-                status, iterations = result.info.status, result.info.iter
-                fault = self._judge(result.info.status_val, result.x, start, overrun)
+                status, iterations = result.status, result.iterations
+                fault = self._judge(result.status_val, result.x, start, overrun)
         else:
             self.observer.skip()
         if fault is None:
-            sol = np.array(result.x)  # OSQP's own buffer is overwritten by the next solve
+            sol = result.x  # an array of its own (the plan keeps views of it)
             z = sol[: n * NE].reshape(n, NE)[:, :ERROR_DIM]
             w = sol[self._iw : self._is].reshape(n, NU)
             plan_u = self._u_bar
@@ -697,8 +701,6 @@ class Mpc:
         self._q_z[:-1, ES] -= lag
         self._q_w[:, 4:] = lag
         self._q_w[:, :4] = self.cfg.w_thrust * (u_bar[THRUST] - hold.thrust)
-        if refresh:  # the refactorization happens here; the vectors go in at the tick
-            self._solver.update(Ax=self._ax)
         self._x_bar[:] = x_bar
         return refresh
 
@@ -738,13 +740,16 @@ class Mpc:
         return moved > self.cfg.relinearize_tolerance
 
     def _relinearize(self, x_bar: Array, thrust: Array) -> None:
-        """Rebuild Ad, Bd and Gamma at (x̄, ū, the rotors' thrust) into the constraint values."""
+        """Rebuild Ad, Bd and Gamma at (x̄, ū, the rotors' thrust) into the constraint values
+        and hand them to OSQP (its KKT refactorization; the vectors go in at the tick)."""
         a_e, b_e = self._jacobians(x_bar, self._u_bar, thrust)
         self._a_d, self._gamma = discretize(a_e, self.dt)
         self._gamma_vw = self._gamma[:, _EVW]
         b_d = self._gamma @ b_e
         self._ax[self._ax_ad] = -self._a_d[self._ad_rc]
         self._ax[self._ax_bd] = -b_d[self._bd_rc]
+        self._fresh = False  # until OSQP has taken them: if it refuses, the next build retries
+        self._solver.update_a(self._ax)
         self._lin[:] = x_bar
         self._lin_thrust[:] = thrust
         self._fresh = True

@@ -30,6 +30,7 @@ from teleopd.links.ticker import every
 from teleopd.links.udp import Address, UdpEndpoint, bound_socket, open_endpoint
 from teleopd.plot import sim_figures
 from teleopd.scenario import Scenario, load_scenario
+from teleopd.sim import scheduling
 from teleopd.sim.summary import docking, mode_sequence, ridden_through, tracking_rmse
 from teleopd.sim.world import MOCAP_RATE_HZ, World
 
@@ -196,7 +197,7 @@ class SimSession:
 
 async def start_daemon_process(folder: Path) -> asyncio.subprocess.Process:
     """`teleopd run` on folder/teleopd.toml, logging to folder/daemon.log (appended)."""
-    with (folder / "daemon.log").open("ab") as daemon_log:
+    with (folder / "daemon.log").open("ab") as daemon_log, scheduling.normal():
         return await asyncio.create_subprocess_exec(
             sys.executable,
             "-m",
@@ -246,19 +247,20 @@ async def sim_session(
     freezer = every(GC_FREEZE_INTERVAL_S, lambda now: gc.freeze())
     await world.start()
     session = SimSession(world, telemetry, folder, None)
-    try:
-        if start_daemon:
-            toml = dump_toml(daemon_config(daemon or config, listener.local_address, folder))
-            (folder / "teleopd.toml").write_text(toml)
-            (folder / "daemon.log").write_bytes(b"")
-            session.process = await start_daemon_process(folder)
-        yield session
-    finally:
-        await stop_daemon(session.process)
-        await world.close()
-        listener.close()
-        freezer.close()
-        gc.unfreeze()
+    with scheduling.batch():  # the world never preempts the daemon (teleopd.sim.scheduling)
+        try:
+            if start_daemon:
+                toml = dump_toml(daemon_config(daemon or config, listener.local_address, folder))
+                (folder / "teleopd.toml").write_text(toml)
+                (folder / "daemon.log").write_bytes(b"")
+                session.process = await start_daemon_process(folder)
+            yield session
+        finally:
+            await stop_daemon(session.process)
+            await world.close()
+            listener.close()
+            freezer.close()
+            gc.unfreeze()
 
 
 async def simulate(

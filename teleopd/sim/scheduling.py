@@ -1,0 +1,47 @@
+"""The simulated world yields the CPU to the daemon, as the machines it stands in for would.
+
+On the robot, Motive, Hand Engine and the flight controller run on other computers. In the
+simulation they share the daemon's two cores, and Linux lets a task it wakes preempt the one
+running: every setpoint the daemon sent woke the fake flight controller, which then ran its
+callback inside the daemon's ``sendto``. Measured with `teleopd bench loop --mocap-hz 200`
+on this project's 2-core VM, the send took 216 µs at the median (p90 282 µs); with the world's
+thread under SCHED_BATCH, which never preempts on wake-up, 24 µs (p90 31 µs). Changing
+between SCHED_OTHER and SCHED_BATCH needs no privilege.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from collections.abc import Iterator
+
+log = logging.getLogger("teleopd.sim")
+
+
+@contextlib.contextmanager
+def scheduled_as(policy: str) -> Iterator[None]:
+    """Run the calling thread under the policy named (os.SCHED_..., priority 0) inside the
+    block, then restore its own. Where the platform has no such policy or refuses it, the block
+    runs as it was (logged)."""
+    try:
+        old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, getattr(os, policy), os.sched_param(0))
+    except (AttributeError, OSError) as error:
+        log.debug("cannot change the scheduling policy: %s", error)
+        yield
+        return
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, old_policy, old_param)
+
+
+def batch() -> contextlib.AbstractContextManager[None]:
+    """The world's policy: it never preempts the daemon when a datagram wakes it."""
+    return scheduled_as("SCHED_BATCH")
+
+
+def normal() -> contextlib.AbstractContextManager[None]:
+    """The daemon's policy: it must not inherit the world's at fork."""
+    return scheduled_as("SCHED_OTHER")
