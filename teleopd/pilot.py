@@ -221,7 +221,7 @@ class Pilot:
             return
         state = self.estimator.predict(at)
         if state.valid:
-            q = state.q if tick.target_q is None else tick.target_q
+            q = _target_attitude(state, tick.target_q)
             x = _mpc_state(state, self.servos.angles_at(at))
             self.mpc.prepare(x, tick.target_p, q, at, _feedforward(tick))
 
@@ -270,7 +270,7 @@ class Pilot:
         feedforward: bool,
     ) -> Setpoint:
         """Drive the estimated state to the target: MPC (actuator profile) or a pose setpoint."""
-        q = state.q if target_q is None else target_q
+        q = _target_attitude(state, target_q)
         if self.mpc is None:
             return PoseSetpoint(now, np.array(target_p, dtype=float), np.array(q, dtype=float))
         result = self.mpc.step(_mpc_state(state, servo), target_p, q, now, feedforward, mpc_overrun)
@@ -294,6 +294,11 @@ class Pilot:
         zero = np.zeros(3)
         command = self.fallback.level_hover(zero, zero, imu.q, imu.omega, zero)
         return ActuatorSetpoint(now, command.thrust, command.servo, BLIND_LEVEL_HOVER, None)
+
+
+def _target_attitude(state: State, target_q: Array | None) -> Array:
+    """The attitude to fly: the target's, or the estimate's where the mode sets none."""
+    return state.q if target_q is None else target_q
 
 
 def _feedforward(tick: TickResult) -> bool:
