@@ -51,7 +51,6 @@ from teleopd.geometry import (
     IDENTITY_Q,
     all_finite,
     is_unit_quat,
-    norm,
     quat_conj,
     quat_exp,
     quat_log,
@@ -62,10 +61,14 @@ from teleopd.geometry import (
 Array = NDArray[np.float64]
 Outcome = Literal["fused", "outlier", "reacquired", "restarted"]  # what an update did
 _VALUE, _RATE, _RATE2 = 0, 1, 2
-# A filter's covariance [[a, b, c], [b, e, f], [c, f, i]] is kept as the six Python floats
-# (a, b, c, e, f, i), and its propagation and updates are written out on them: a third of the
-# time of the numpy calls on 3x3 matrices (this runs on every mocap frame and IMU sample).
+# A filter's state rows are lists of three Python floats and its covariance [[a, b, c], [b, e,
+# f], [c, f, i]] the six floats (a, b, c, e, f, i); propagation and updates are written out on
+# them. This runs on every mocap frame and IMU sample, where numpy's calls on 3x3 arrays cost
+# most: one frame's whole path (decode to estimate) took 144 µs with the caches flushed between
+# frames, as in the daemon, against 123 µs so (84 -> 80 µs hot); the covariances alone, on
+# floats before the state, had cut it from 182 µs.
 Covariance = tuple[float, float, float, float, float, float]
+Vec3 = list[float]
 
 
 @dataclass(frozen=True)
@@ -109,9 +112,11 @@ class _KinematicFilter:
         restart_after_s: float,
     ) -> None:
         """A filter driven by white rate'' of density psd, with |rate'| <= max_rate_change."""
-        self.x = np.zeros((3, 3))  # rows: value, rate, rate'; one column per axis
+        self.value: Vec3 = [0.0, 0.0, 0.0]  # per axis
+        self.rate: Vec3 = [0.0, 0.0, 0.0]
+        self.rate2: Vec3 = [0.0, 0.0, 0.0]  # rate'
         self.cov: Covariance = (0.0,) * 6
-        self.offset = np.zeros(3)  # measured minus fused value: a believed jump being slewed out
+        self.offset: Vec3 = [0.0, 0.0, 0.0]  # measured minus fused: a believed jump slewed out
         self.since_agreed_s = 0.0  # from the newest value measurement that agreed to the newest
         self._max_rate_change = max_rate_change
         self._slew = slew
@@ -129,17 +134,15 @@ class _KinematicFilter:
         self._outliers = 0  # value outliers in a row (a believed one included)
         self._probation = 0  # value measurements still to agree after a believed jump or restart
         self._rate_outliers = 0  # rate outliers in a row
-        self._innovation = np.empty(3)
-        self._gain = np.empty(3)
-        self._transition = np.eye(3)
         self._psd = psd
 
-    def start(self, value: Array) -> None:
+    def start(self, value: Vec3) -> None:
         """Begin at value, at rest, with the start variances (rate' anywhere within its bound)."""
-        self.x[:] = 0.0
-        self.x[_VALUE] = value
+        self.value = list(value)
+        self.rate = [0.0, 0.0, 0.0]
+        self.rate2 = [0.0, 0.0, 0.0]
         self.cov = self._start_cov
-        self.offset[:] = 0.0
+        self.offset = [0.0, 0.0, 0.0]
         self.since_agreed_s = 0.0
         self._outliers = self._probation = self._rate_outliers = 0
 
@@ -151,9 +154,10 @@ class _KinematicFilter:
         dt^2/2], [., ., dt]].
         """
         h = 0.5 * dt * dt
-        self._transition[0, 1] = self._transition[1, 2] = dt
-        self._transition[0, 2] = h
-        self.x[:] = self._transition @ self.x
+        self.value = [
+            p + dt * v + h * a for p, v, a in zip(self.value, self.rate, self.rate2, strict=True)
+        ]
+        self.rate = [v + dt * a for v, a in zip(self.rate, self.rate2, strict=True)]
         a, b, c, e, f, i = self.cov
         r0, r1, r2 = a + dt * b + h * c, b + dt * e + h * f, c + dt * f + h * i  # row 0 of F P
         r11, r12 = e + dt * f, f + dt * i  # row 1 of F P, past its first column
@@ -170,10 +174,15 @@ class _KinematicFilter:
 
     def extrapolate(self, dt: float) -> tuple[Array, Array]:
         """Value and rate dt seconds ahead at constant rate' (the filter is unchanged)."""
-        rate = self.x[_RATE] + dt * self.x[_RATE2]
-        return self.x[_VALUE] + dt * self.x[_RATE] + (0.5 * dt * dt) * self.x[_RATE2], rate
+        h = 0.5 * dt * dt
+        value = [
+            p + dt * v + h * a for p, v, a in zip(self.value, self.rate, self.rate2, strict=True)
+        ]
+        return np.array(value), np.array(
+            [v + dt * a for v, a in zip(self.rate, self.rate2, strict=True)]
+        )
 
-    def update_value(self, innovation: Array, variance: float, interval: float) -> Outcome:
+    def update_value(self, innovation: Vec3, variance: float, interval: float) -> Outcome:
         """Gate and fuse a value measurement taken interval s after the previous one.
 
         It is compared net of the offset, which is slewed out meanwhile. Past ``reacquire``
@@ -182,14 +191,15 @@ class _KinematicFilter:
         none agreed for ``restart_after_s``, restarts the filter on it (on probation as well).
         """
         self.since_agreed_s += interval
-        innovation = np.subtract(innovation, self.offset, out=self._innovation)
-        offset = norm(self.offset)
+        innovation = [d - o for d, o in zip(innovation, self.offset, strict=True)]
+        offset = math.hypot(*self.offset)
         if offset > 0.0:
-            step = min(1.0, self._slew * interval / offset) * self.offset
-            self.x[_VALUE] += step
-            self.offset -= step
+            k = min(1.0, self._slew * interval / offset)
+            step = [k * o for o in self.offset]
+            self.value = [p + d for p, d in zip(self.value, step, strict=True)]
+            self.offset = [o - d for o, d in zip(self.offset, step, strict=True)]
         s = self.cov[0] + variance
-        size = norm(innovation)
+        size = math.hypot(*innovation)
         if size <= self._gate_sigma * math.sqrt(s) + self._max_rate_change * interval**2:
             self._fuse(_VALUE, innovation, size, s, interval)
             self._outliers = 0
@@ -197,24 +207,26 @@ class _KinematicFilter:
             self.since_agreed_s = 0.0
             return "fused"
         if self._probation or self.since_agreed_s > self._restart_after_s:
-            self.start(self.x[_VALUE] + self.offset + innovation)
+            self.start(
+                [p + o + d for p, o, d in zip(self.value, self.offset, innovation, strict=True)]
+            )
             self._probation = self._reacquire
             return "restarted"
         self._outliers += 1
         if self._outliers <= self._reacquire:
             return "outlier"
-        self.offset += innovation
+        self.offset = [o + d for o, d in zip(self.offset, innovation, strict=True)]
         self._probation = self._reacquire
         return "reacquired"
 
-    def update_rate(self, innovation: Array, variance: float, interval: float) -> bool:
+    def update_rate(self, innovation: Vec3, variance: float, interval: float) -> bool:
         """Gate and fuse a rate measurement taken interval s after the last; False if an outlier.
 
         Past ``reacquire`` outliers in a row the data is believed again: fused (within the rate
         bound unless on probation) until within one standard deviation.
         """
         s = self.cov[3] + variance
-        size = norm(innovation)
+        size = math.hypot(*innovation)
         sigmas = 1.0 if self._rate_outliers > self._reacquire else self._gate_sigma
         if size <= sigmas * math.sqrt(s) + 2.0 * self._max_rate_change * interval:
             self._rate_outliers = 0
@@ -230,7 +242,7 @@ class _KinematicFilter:
         """From the ``reacquire``-th value outlier in a row until one agrees, and on probation."""
         return self._outliers >= self._reacquire or self._probation > 0
 
-    def _fuse(self, row: int, innovation: Array, size: float, s: float, interval: float) -> None:
+    def _fuse(self, row: int, innovation: Vec3, size: float, s: float, interval: float) -> None:
         """Kalman update of one row, scaled down to move the rate by at most its bound over the
         interval (unbounded on probation: the rates are in doubt then, and the estimate invalid)."""
         a, b, c, e, f, i = self.cov
@@ -239,11 +251,14 @@ class _KinematicFilter:
         rate_step = g1 * size
         limit = self._max_rate_change * interval
         scale = limit / rate_step if rate_step > limit and not self._probation else 1.0
-        self._gain[:] = (g0, g1, g2)
-        self.x += self._gain[:, None] * (scale * innovation)  # np.outer's product, in place
-        rate2 = norm(self.x[_RATE2])
+        scaled = [scale * d for d in innovation]
+        self.value = [p + g0 * d for p, d in zip(self.value, scaled, strict=True)]
+        self.rate = [v + g1 * d for v, d in zip(self.rate, scaled, strict=True)]
+        self.rate2 = [a + g2 * d for a, d in zip(self.rate2, scaled, strict=True)]
+        rate2 = math.hypot(*self.rate2)
         if rate2 > self._max_rate_change:
-            self.x[_RATE2] *= self._max_rate_change / rate2
+            shrink = self._max_rate_change / rate2
+            self.rate2 = [a * shrink for a in self.rate2]
         # P <- P - g k': each entry once, so it stays symmetric
         self.cov = (a - g0 * k0, b - g0 * k1, c - g0 * k2, e - g1 * k1, f - g1 * k2, i - g2 * k2)
 
@@ -299,8 +314,8 @@ class Estimator:
 
     def _fold_attitude(self) -> None:
         """Move the filter's small rotation δθ into the reference quaternion (δθ -> 0)."""
-        self._q = quat_normalize(quat_mul(self._q, quat_exp(self._attitude.x[_VALUE])))
-        self._attitude.x[_VALUE] = 0.0
+        self._q = quat_normalize(quat_mul(self._q, quat_exp(self._attitude.value)))
+        self._attitude.value = [0.0, 0.0, 0.0]
 
     def on_mocap(self, t_sample: float, p: Array, q: Array) -> bool:
         """Fuse a mocap pose (world p, body->world q) sampled at t_sample; False unless all used."""
@@ -313,8 +328,8 @@ class Estimator:
         self.stats.mocap_used += 1
         c = self.config
         if not self._started:
-            self._position.start(p)
-            self._attitude.start(np.zeros(3))
+            self._position.start(p.tolist())
+            self._attitude.start([0.0, 0.0, 0.0])
             self._q = quat_normalize(q)
             self._t_mocap = self._t_imu = self._t_attitude = t_sample
             self._started = True
@@ -324,12 +339,15 @@ class Estimator:
         self._position.propagate(interval)
         outcomes = [
             self._position.update_value(
-                p - self._position.x[_VALUE], c.mocap_position_std_m**2, interval
+                [m - e for m, e in zip(p.tolist(), self._position.value, strict=True)],
+                c.mocap_position_std_m**2,
+                interval,
             )
         ]
         self._propagate_attitude(t_sample)
-        back = quat_exp((t_sample - self._t_attitude) * self._attitude.x[_RATE])
-        innovation = quat_log(quat_mul(quat_conj(quat_mul(self._q, back)), q))
+        back_s = t_sample - self._t_attitude
+        back = quat_exp([back_s * w for w in self._attitude.rate])
+        innovation = quat_log(quat_mul(quat_conj(quat_mul(self._q, back)), q)).tolist()
         outcomes.append(
             self._attitude.update_value(innovation, c.mocap_attitude_std_rad**2, interval)
         )
@@ -361,7 +379,9 @@ class Estimator:
         self._t_imu = t_sample
         self._propagate_attitude(t_sample)
         used = self._attitude.update_rate(
-            omega - self._attitude.x[_RATE], self.config.imu_rate_std_rad_s**2, interval
+            [m - e for m, e in zip(omega.tolist(), self._attitude.rate, strict=True)],
+            self.config.imu_rate_std_rad_s**2,
+            interval,
         )
         self.stats.outliers += not used
         return used

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from teleopd.config import EstimationConfig, PlantConfig, RobotConfig
 from teleopd.control.allocation import PdController
-from teleopd.estimation import Estimator, State
+from teleopd.estimation import Estimator, State, _KinematicFilter
 from teleopd.geometry import IDENTITY_Q, euler_to_quat, quat_conj, quat_exp, quat_log, quat_mul
 from teleopd.sim.plant import Plant
 
@@ -421,3 +421,41 @@ def test_bunched_stamps_of_a_smooth_flight_end_near_the_truth(
     assert float(np.linalg.norm(s.p - p)) < 0.002
     assert float(np.linalg.norm(s.v - v)) < 0.04
     assert float(np.linalg.norm(quat_log(quat_mul(quat_conj(q), s.q)))) < 0.002
+
+
+def _matrix(cov: tuple[float, ...]) -> np.ndarray:
+    """The filter's six covariance floats as the symmetric 3x3 matrix."""
+    a, b, c, e, f, i = cov
+    return np.array([[a, b, c], [b, e, f], [c, f, i]])
+
+
+@given(
+    st.floats(1e-4, 0.05),
+    st.lists(st.floats(-1.0, 1.0), min_size=9, max_size=9),
+    st.lists(st.floats(-0.01, 0.01), min_size=3, max_size=3),
+)
+def test_the_filter_algebra_is_the_kalman_filters(
+    dt: float, factor: list[float], innovation: list[float]
+) -> None:
+    """The propagation and update written out on floats equal the matrix forms: x <- F x,
+    P <- F P F' + Q, then for a value measurement g = P[:, 0] / s, x <- x + g (innovation)',
+    P <- P - g P[0, :] (no rate limit on probation)."""
+    kf = _KinematicFilter(2.0, 1e9, 1.0, 1e9, 3, (0.01, 0.5), 0.5)
+    m = np.array(factor).reshape(3, 3)
+    p0 = m @ m.T + 1e-3 * np.eye(3)
+    kf.cov = (p0[0, 0], p0[0, 1], p0[0, 2], p0[1, 1], p0[1, 2], p0[2, 2])
+    x0 = np.array(factor).reshape(3, 3)
+    kf.value, kf.rate, kf.rate2 = (list(row) for row in x0.tolist())
+    transition = np.array([[1.0, dt, dt * dt / 2], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    powers = np.array([[5, 4, 3], [4, 3, 2], [3, 2, 1]])
+    noise = 2.0 * dt**powers / np.array([[20.0, 8.0, 6.0], [8.0, 3.0, 2.0], [6.0, 2.0, 1.0]])
+    kf.propagate(dt)
+    x1, p1 = transition @ x0, transition @ p0 @ transition.T + noise
+    np.testing.assert_allclose([kf.value, kf.rate, kf.rate2], x1, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(_matrix(kf.cov), p1, rtol=1e-12, atol=1e-15)
+    assert kf.update_value(innovation, 0.3, dt) == "fused"
+    s = p1[0, 0] + 0.3
+    gain = p1[:, 0] / s
+    x2 = x1 + np.outer(gain, innovation)
+    np.testing.assert_allclose([kf.value, kf.rate, kf.rate2], x2, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(_matrix(kf.cov), p1 - np.outer(gain, p1[0]), rtol=1e-12, atol=1e-15)
