@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import osqp
@@ -23,19 +24,11 @@ class Twin(QpSolver):
     """A QpSolver that repeats every call on an osqp.OSQP set up alike and checks that each
     solve gives the same solution, status and iterations."""
 
-    def __init__(
-        self,
-        p: sp.csc_matrix,
-        q: Array,
-        a: sp.csc_matrix,
-        lower: Array,
-        upper: Array,
-        **settings: float | int | bool,
-    ) -> None:
-        """Both solvers set up from the same data and settings."""
-        super().__init__(p, q, a, lower, upper, **settings)
+    def __init__(self, *data: Any, **settings: float | int | bool) -> None:
+        """Both solvers set up from the same data (P, q, A, l, u) and settings."""
+        super().__init__(*data, **settings)
         self.wrapper = osqp.OSQP()
-        self.wrapper.setup(p, q, a, lower, upper, **settings)
+        self.wrapper.setup(*data, **settings)
         self.a_updates = 0
         self.statuses: list[str] = []
 
