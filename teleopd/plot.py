@@ -194,6 +194,29 @@ def _rgb(colour: Colour) -> tuple[float, float, float]:
     return (red / 255.0, green / 255.0, blue / 255.0)
 
 
+def figure_segments(table: Ticks) -> list[Segment]:
+    """The stretches that get a figure each: the mode segments, but a failsafe ridden through
+    (back in the mode it left: a brief loss of the robot pose) stays inside that mode's
+    stretch, as the sim summary counts no change of mode there; the figure shades it."""
+    out: list[Segment] = []
+    for segment in segments(table):
+        if len(out) >= 2 and out[-1].mode == "failsafe" and out[-2].mode == segment.mode:
+            out.pop()
+            out[-1] = Segment(segment.mode, out[-1].start, segment.stop)
+        else:
+            out.append(segment)
+    return out
+
+
+def _failsafes_within(table: Ticks, segment: Segment) -> list[Segment]:
+    """The failsafe stretches ridden through inside a figure's stretch."""
+    return [
+        s
+        for s in segments(table)
+        if s.mode == "failsafe" and segment.start < s.start and s.stop < segment.stop
+    ]
+
+
 def _bands(axes: Axes, table: Ticks, t0: float, labels: bool, alpha: float) -> None:
     """The modes as coloured bands behind a time axis."""
     for segment in segments(table):
@@ -307,12 +330,20 @@ def _operation(
             grid[0][i].plot(flown.t - t0, flown.p[:, i], color="black", lw=0.9)
             grid[1][i].plot(flown.t - t0, np.degrees(angles[:, i]), color="black", lw=0.9)
         grid[0][0].plot([], [], color="black", label="robot")
+    failsafes = _failsafes_within(table, segment)
+    shade = _rgb(MODE_LOOKS["failsafe"].schemes[0].background)
     for row, span in ((grid[0], MIN_SPAN_M), (grid[1], MIN_SPAN_DEG)):
         for axes in row:
             axes.grid(alpha=0.3)
             _min_span(axes, span)
+            for failsafe in failsafes:  # to the first tick back in the mode
+                lost, back = float(table.t[failsafe.start]), float(table.t[failsafe.stop])
+                axes.axvspan(lost - t0, back - t0, color=shade, alpha=0.6, lw=0, zorder=0)
     grid[0][0].legend(fontsize=8)
     title = f"Operation {start - t0:.1f}-{end - t0:.1f} s: target and robot ({len(rows)} ticks)"
+    if failsafes:
+        at = ", ".join(f"{f.times(table)[0] - t0:.1f} s" for f in failsafes)
+        title += f"; failsafe ridden through (shaded) at {at}"
     return _save(figure, path, title, titles)
 
 
@@ -400,7 +431,7 @@ def write_figures(session: Session, out: Path) -> list[Written]:
     t0 = float(session.header["started_monotonic"])
     out.mkdir(parents=True, exist_ok=True)
     written = [_timeline(table, robot, t0, out / "timeline.png")]
-    for number, segment in enumerate(segments(table), start=1):
+    for number, segment in enumerate(figure_segments(table), start=1):
         if segment.stop - segment.start < MIN_TICKS:
             continue
         path = out / f"segment-{number:02d}-{segment.mode}.png"

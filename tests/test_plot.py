@@ -123,3 +123,24 @@ def test_euler_angles_past_pitch_90_follow_the_reference() -> None:
     np.testing.assert_allclose(np.degrees(near), [[0.0, 95.0, 0.0]], atol=1e-9)
     away = euler_near(q, np.radians([[180.0, 85.0, 180.0]]))
     np.testing.assert_allclose(np.abs(np.degrees(away)), [[180.0, 85.0, 180.0]], atol=1e-9)
+
+
+def test_a_failsafe_ridden_through_stays_in_its_operation_figure(
+    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
+) -> None:
+    """operation_follow with ten Operation ticks in mid-flight relabelled failsafe (as a brief
+    loss of the robot pose ridden through leaves them): one Operation figure for the whole
+    stretch, saying where the failsafe was, not one before it and one after."""
+    session = load_session(recorded("operation_follow", tmp_path_factory))
+    operation = [i for i, r in enumerate(session.records) if r.get("mode") == "operation"]
+    middle = set(operation[len(operation) // 2 : len(operation) // 2 + 10])
+    relabelled = [
+        {**r, "mode": "failsafe"} if i in middle else r for i, r in enumerate(session.records)
+    ]
+    plain = write_figures(session, tmp_path / "plain")
+    written = write_figures(Session(session.header, relabelled, session.parts, []), tmp_path)
+    assert [w.path.name for w in written] == [w.path.name for w in plain]
+    assert [w.path.name for w in written] == ["timeline.png", "segment-02-operation.png"]
+    assert written[1].title.split(":")[0] == plain[1].title.split(":")[0]  # the same span
+    assert "failsafe ridden through (shaded) at" in written[1].title
+    assert "failsafe" not in plain[1].title
