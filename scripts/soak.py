@@ -139,6 +139,7 @@ async def soak(folder: Path, minutes: float, sample_s: float, echo: Any = print)
         folder,
         echo=lambda line: None,
         world_telemetry=("127.0.0.1", 0),
+        yield_cpu=True,
     ) as session:
         process = session.process
         assert process is not None

@@ -75,20 +75,23 @@ async def _follow(config: Config, folder: Path, **options: object) -> dict[str, 
 
 @pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="no scheduling policies here")
 def test_the_world_yields_to_the_daemon_which_runs_as_normal(tmp_path: Path) -> None:
-    """In a session the world's thread is SCHED_BATCH, so a datagram that wakes it never
-    preempts the daemon (teleopd.sim.scheduling), and the daemon it spawned is SCHED_OTHER;
-    after the session the caller's own policy is back."""
+    """In a session with yield_cpu (teleopd sim, bench loop, the soak) the world's thread is
+    SCHED_BATCH, so a datagram that wakes it never preempts the daemon (teleopd.sim.scheduling),
+    and the daemon it spawned is SCHED_OTHER; after the session the caller's own policy is back.
+    Without it (the tests' sessions) the world keeps its policy."""
     before = os.sched_getscheduler(0)
 
-    async def run() -> tuple[int, int]:
-        async with _session(loopback_config(), tmp_path, "operation_follow") as session:
+    async def run(yield_cpu: bool) -> tuple[int, int]:
+        async with _session(
+            loopback_config(), tmp_path, "operation_follow", yield_cpu=yield_cpu
+        ) as session:
             await session.telemetry.wait_for(lambda s: True, timeout_s=15.0)
             assert session.process is not None
             return os.sched_getscheduler(0), os.sched_getscheduler(session.process.pid)
 
-    world, daemon = asyncio.run(run())
-    assert (world, daemon) == (os.SCHED_BATCH, os.SCHED_OTHER)
+    assert asyncio.run(run(True)) == (os.SCHED_BATCH, os.SCHED_OTHER)
     assert os.sched_getscheduler(0) == before
+    assert asyncio.run(run(False)) == (before, os.SCHED_OTHER)
 
 
 def test_an_unknown_scheduling_policy_leaves_the_thread_as_it_was() -> None:

@@ -203,7 +203,8 @@ def test_degraded_mocap_keeps_flying(
     20 ms late (order kept; from the start, as a slow link is): no fault, Operation goes on, the
     robot follows the hand as in the clean run."""
     result = asyncio.run(_degraded_mocap_flight(tmp_path, faults, from_start))
-    assert all(_flying(s) for s in result["statuses"])
+    doubted = [(s.t, s.mode, s.faults) for s in result["statuses"] if not _flying(s)]
+    assert doubted == []
     assert "operation" in {s.mode for s in result["statuses"]}
     np.testing.assert_allclose(result["moved"], [0.3, 0.0, 0.2], atol=atol)
     counts = result["counts"]

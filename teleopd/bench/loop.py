@@ -36,6 +36,7 @@ def run(
                 seconds,
                 mocap_rate_hz=mocap_rate_hz,
                 echo=_quiet,
+                yield_cpu=True,
             )
         )
         stats: dict[str, float | str] = json.loads((folder / "daemon-stats.json").read_text())

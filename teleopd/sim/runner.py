@@ -116,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
             version,
             start_daemon=not args.no_daemon,
             mocap_rate_hz=args.mocap_hz,
+            yield_cpu=True,
         )
     )
     print_summary(summary, folder)
@@ -224,8 +225,14 @@ async def sim_session(
     world_telemetry: Address = WORLD_TELEMETRY,
     daemon: Config | None = None,
     signing_key: bytes | None = None,
+    yield_cpu: bool = False,
 ) -> AsyncIterator[SimSession]:
-    """Start the world and `teleopd run` (on daemon, else config); on exit SIGTERM it, close all."""
+    """Start the world and `teleopd run` (on daemon, else config); on exit SIGTERM it, close all.
+
+    yield_cpu: the world's thread never preempts the daemon (teleopd.sim.scheduling), for runs
+    that show or measure the daemon's timing; tests leave it off, so that the world keeps real
+    time against whatever else the machine runs.
+    """
     world = World(
         config,
         scenario,
@@ -247,7 +254,7 @@ async def sim_session(
     freezer = every(GC_FREEZE_INTERVAL_S, lambda now: gc.freeze())
     await world.start()
     session = SimSession(world, telemetry, folder, None)
-    with scheduling.batch():  # the world never preempts the daemon (teleopd.sim.scheduling)
+    with scheduling.batch() if yield_cpu else contextlib.nullcontext():
         try:
             if start_daemon:
                 toml = dump_toml(daemon_config(daemon or config, listener.local_address, folder))
@@ -273,10 +280,20 @@ async def simulate(
     mocap_rate_hz: float = MOCAP_RATE_HZ,
     echo: Echo = print,
     world_telemetry: Address = WORLD_TELEMETRY,
+    yield_cpu: bool = False,
 ) -> dict[str, object]:
-    """Run the world (and the daemon) for duration_s; return the summary as a plain dict."""
+    """Run the world (and the daemon) for duration_s; return the summary as a plain dict
+    (yield_cpu as for sim_session)."""
     async with sim_session(
-        config, scenario, folder, natnet_version, start_daemon, mocap_rate_hz, echo, world_telemetry
+        config,
+        scenario,
+        folder,
+        natnet_version,
+        start_daemon,
+        mocap_rate_hz,
+        echo,
+        world_telemetry,
+        yield_cpu=yield_cpu,
     ) as session:
         await _play(session.world, session.telemetry, duration_s, session.process, echo)
     process = session.process

@@ -7,6 +7,12 @@ callback inside the daemon's ``sendto``. Measured with `teleopd bench loop --moc
 on this project's 2-core VM, the send took 216 µs at the median (p90 282 µs); with the world's
 thread under SCHED_BATCH, which never preempts on wake-up, 24 µs (p90 31 µs). Changing
 between SCHED_OTHER and SCHED_BATCH needs no privilege.
+
+Only the runs that show or measure the daemon's timing do this (`teleopd sim`, `teleopd bench
+loop`, scripts/soak.py: ``yield_cpu``). The tests' sessions leave the world as it is: a world
+that never preempts anything also waits behind every other busy process on the machine, and
+in one full CI run the frames it delayed by 50 ms for a fault test came late enough to count
+as a lost robot pose.
 """
 
 from __future__ import annotations
