@@ -60,7 +60,7 @@ from teleopd.geometry import (
 
 Array = NDArray[np.float64]
 Outcome = Literal["fused", "outlier", "reacquired", "restarted"]  # what an update did
-_VALUE, _RATE, _RATE2 = 0, 1, 2
+_VALUE, _RATE = 0, 1  # the rows a measurement updates
 # A filter's state rows are lists of three Python floats and its covariance [[a, b, c], [b, e,
 # f], [c, f, i]] the six floats (a, b, c, e, f, i); propagation and updates are written out on
 # them. This runs on every mocap frame and IMU sample, where numpy's calls on 3x3 arrays cost
@@ -154,10 +154,7 @@ class _KinematicFilter:
         dt^2/2], [., ., dt]].
         """
         h = 0.5 * dt * dt
-        self.value = [
-            p + dt * v + h * a for p, v, a in zip(self.value, self.rate, self.rate2, strict=True)
-        ]
-        self.rate = [v + dt * a for v, a in zip(self.rate, self.rate2, strict=True)]
+        self.value, self.rate = self._ahead(dt)
         a, b, c, e, f, i = self.cov
         r0, r1, r2 = a + dt * b + h * c, b + dt * e + h * f, c + dt * f + h * i  # row 0 of F P
         r11, r12 = e + dt * f, f + dt * i  # row 1 of F P, past its first column
@@ -174,13 +171,15 @@ class _KinematicFilter:
 
     def extrapolate(self, dt: float) -> tuple[Array, Array]:
         """Value and rate dt seconds ahead at constant rate' (the filter is unchanged)."""
+        value, rate = self._ahead(dt)
+        return np.array(value), np.array(rate)
+
+    def _ahead(self, dt: float) -> tuple[Vec3, Vec3]:
+        """Value and rate dt seconds ahead at constant rate'."""
         h = 0.5 * dt * dt
-        value = [
-            p + dt * v + h * a for p, v, a in zip(self.value, self.rate, self.rate2, strict=True)
-        ]
-        return np.array(value), np.array(
-            [v + dt * a for v, a in zip(self.rate, self.rate2, strict=True)]
-        )
+        rows = zip(self.value, self.rate, self.rate2, strict=True)
+        value = [p + dt * v + h * acc for p, v, acc in rows]
+        return value, [v + dt * acc for v, acc in zip(self.rate, self.rate2, strict=True)]
 
     def update_value(self, innovation: Vec3, variance: float, interval: float) -> Outcome:
         """Gate and fuse a value measurement taken interval s after the previous one.
@@ -254,11 +253,11 @@ class _KinematicFilter:
         scaled = [scale * d for d in innovation]
         self.value = [p + g0 * d for p, d in zip(self.value, scaled, strict=True)]
         self.rate = [v + g1 * d for v, d in zip(self.rate, scaled, strict=True)]
-        self.rate2 = [a + g2 * d for a, d in zip(self.rate2, scaled, strict=True)]
+        self.rate2 = [acc + g2 * d for acc, d in zip(self.rate2, scaled, strict=True)]
         rate2 = math.hypot(*self.rate2)
         if rate2 > self._max_rate_change:
             shrink = self._max_rate_change / rate2
-            self.rate2 = [a * shrink for a in self.rate2]
+            self.rate2 = [acc * shrink for acc in self.rate2]
         # P <- P - g k': each entry once, so it stays symmetric
         self.cov = (a - g0 * k0, b - g0 * k1, c - g0 * k2, e - g1 * k1, f - g1 * k2, i - g2 * k2)
 
