@@ -365,3 +365,44 @@ def test_an_unusable_prediction_prepares_nothing_and_the_tick_builds_its_own() -
     assert not result.prepared and result.fault is None
     with pytest.raises(ValueError):
         mpc.prepare(x[:10], target, IDENTITY_Q, 0.02)
+
+
+def test_the_float_written_reference_is_the_quaternion_algebra() -> None:
+    """_reference and hold_input, written on Python floats for speed, agree with the chart's
+    definition in quaternion and matrix algebra at random states, targets and motions."""
+    from teleopd.control.model import ES, ETH, EV, EW, P, Q, S, V, W, cross3
+    from teleopd.control.mpc import carrot, hold_input
+    from teleopd.geometry import quat_conj, quat_mul, quat_to_matrix
+
+    mpc = Mpc(ROBOT, CFG)
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        x = rng.normal(size=17)
+        x[Q] /= np.linalg.norm(x[Q])
+        target_p, target_q = rng.normal(size=3), rng.normal(size=4)
+        target_q /= np.linalg.norm(target_q)
+        mpc.motion.velocity[:], mpc.motion.rate[:] = rng.normal(size=3), rng.normal(size=3)
+        dist = rng.normal(size=6)
+        servo = rng.normal(size=4)
+        mpc._reference(x, target_p, target_q, servo)
+        turn = quat_mul(quat_conj(x[Q]), target_q)
+        turn *= math.copysign(1.0, turn[0])
+        omega = mpc.motion.rate
+        want = np.zeros(20)
+        want[:3] = carrot(target_p - x[P], CFG.max_position_error_m)
+        want[EV] = mpc.motion.velocity - x[V]
+        want[ETH] = 2.0 * turn[1:]
+        want[EW] = quat_to_matrix(turn) @ omega - x[W]
+        want[ES] = servo - x[S]
+        np.testing.assert_allclose(mpc._ref, want, rtol=0, atol=1e-12)
+        want_rate = np.zeros(20)
+        want_rate[:3] = mpc.motion.velocity
+        want_rate[ETH] = turn[0] * omega + cross3(turn[1:], omega)
+        np.testing.assert_allclose(mpc._ref_rate, want_rate, rtol=0, atol=1e-12)
+        hold = hold_input(mpc.model, mpc._pd.allocator, x[Q], dist)
+        weight = mpc.model.mass * (np.array([0.0, 0.0, mpc.model.gravity]) - dist[:3])
+        alloc = mpc._pd.allocator.allocate(
+            quat_to_matrix(x[Q]).T @ weight, -mpc.model.inertia * dist[3:]
+        )
+        np.testing.assert_allclose(hold.thrust, alloc.thrust, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(hold.servo, alloc.servo, rtol=0, atol=1e-9)

@@ -58,10 +58,8 @@ from teleopd.control.airframe import Array
 from teleopd.control.allocation import Allocation, Allocator, PdController
 from teleopd.control.model import (
     DIST_DIM,
-    EP,
     ERROR_DIM,
     ES,
-    ETH,
     EV,
     EW,
     INPUT_DIM,
@@ -75,11 +73,10 @@ from teleopd.control.model import (
     V,
     W,
     attitude_error,
-    cross3,
     discretize,
 )
 from teleopd.control.qp import QpSolver
-from teleopd.geometry import all_finite, quat_conj, quat_mul, quat_to_matrix
+from teleopd.geometry import all_finite
 
 Index = NDArray[np.intp]
 NE = ERROR_DIM + 4  # the QP's error state: the model's, then the four rotor thrusts
@@ -141,7 +138,8 @@ class _Preparation:
         return (
             abs(now - self.at) <= PREPARED_WITHIN_S
             and feedforward == self.feedforward
-            and bool((target_p == self.target_p).all() and (target_q == self.target_q).all())
+            and target_p.tolist() == self.target_p.tolist()
+            and target_q.tolist() == self.target_q.tolist()
         )
 
 
@@ -237,6 +235,7 @@ class DisturbanceObserver:
         self._max = np.array(
             [cfg.max_disturbance_accel_m_s2] * 3 + [cfg.max_disturbance_angular_accel_rad_s2] * 3
         )
+        self._min = -self._max
         self._x = np.zeros(STATE_DIM)
         self._u = model.hover_input()  # the rotors' thrust and the servo command at _now
         self.rotor_thrust = self._u[THRUST]  # a view: the rotors' thrust (4) at the last sample
@@ -271,7 +270,8 @@ class DisturbanceObserver:
         if interval:
             sample = (x[_VW] - self._x[_VW]) / h - 0.5 * (start + self.rates[_VW])
             self.estimate += h / (self._tau + h) * (sample - self.estimate)
-            np.clip(self.estimate, -self._max, self._max, out=self.estimate)
+            np.maximum(self.estimate, self._min, out=self.estimate)  # np.clip's, in a third
+            np.minimum(self.estimate, self._max, out=self.estimate)
         self._now = now
         self._x[:] = x
 
@@ -342,9 +342,23 @@ def hold_input(model: RobotModel, allocator: Allocator, q: Array, dist: Array) -
     model, so the weights leave no offset; taking the current attitude, not the target's,
     keeps a large turn from pulling the servos ahead of the body.
     """
-    weight = model.mass * (np.array([0.0, 0.0, model.gravity]) - dist[:3])
-    force = quat_to_matrix(q).T @ weight
-    return allocator.allocate(force, -model.inertia * dist[3:])
+    # The wrench on Python floats: 4.7 -> 1.1 µs here (the allocation takes 17 µs).
+    d0, d1, d2, d3, d4, d5 = dist.tolist()
+    w, x, y, z = q.tolist()
+    mass, (i0, i1, i2) = model.mass, model.inertia.tolist()
+    force = _rotated(w, -x, -y, -z, -mass * d0, -mass * d1, mass * (model.gravity - d2))
+    return allocator.allocate(np.array(force), np.array([-i0 * d3, -i1 * d4, -i2 * d5]))
+
+
+def _rotated(w: float, x: float, y: float, z: float, *v: float) -> tuple[float, float, float]:
+    """R(q) v for unit quaternion q = (w, x, y, z) and 3-vector v, R as quat_to_matrix(q), on
+    Python floats (a fifth of the time of the 3x3 matrix and its product at this size)."""
+    vx, vy, vz = v
+    return (
+        (1 - 2 * (y * y + z * z)) * vx + 2 * (x * y - w * z) * vy + 2 * (x * z + w * y) * vz,
+        2 * (x * y + w * z) * vx + (1 - 2 * (x * x + z * z)) * vy + 2 * (y * z - w * x) * vz,
+        2 * (x * z - w * y) * vx + 2 * (y * z + w * x) * vy + (1 - 2 * (x * x + y * y)) * vz,
+    )
 
 
 class Mpc:
@@ -625,9 +639,9 @@ class Mpc:
             z = sol[: n * NE].reshape(n, NE)[:, :ERROR_DIM]
             w = sol[self._iw : self._is].reshape(n, NU)
             plan_u = self._u_bar
-            u = np.clip(plan_u + w[0], self.u_min, self.u_max)
+            u = self._within_limits(plan_u + w[0])
         else:
-            u = np.clip(self._fallback(x_meas, target_p, target_q), self.u_min, self.u_max)
+            u = self._within_limits(self._fallback(x_meas, target_p, target_q))
         if not all_finite(u):
             u, fault = self.model.hover_input(), "mpc_failed"
         plan = (
@@ -677,23 +691,10 @@ class Mpc:
         rates = x_bar[_VW].reshape(2, 3)
         self._u_soft[:, :, 0] = self._limits - rates
         self._l_soft[:, :, 1] = -self._limits - rates
-        ref, rate = self._ref, self._ref_rate
-        ref[EP] = carrot(target_p - x_bar[P], self.cfg.max_position_error_m)
-        # The target moves on over the horizon at its own velocity and body rate. In the chart
-        # around x̄ it sits at 2 vec(e), e = q̄* ∘ q_target (w >= 0 side), moving at
-        # e_w omega + vec(e) × omega, and its body rate reads R(e) omega in x̄'s frame.
-        turn = quat_mul(quat_conj(x_bar[Q]), target_q)
-        turn *= math.copysign(1.0, turn[0])
-        omega = self.motion.rate
-        rate[EP] = self.motion.velocity
-        rate[ETH] = turn[0] * omega + cross3(turn[1:], omega)
-        ref[EV] = self.motion.velocity - x_bar[V]
-        ref[ETH] = 2.0 * turn[1:]
-        ref[EW] = quat_to_matrix(turn) @ omega - x_bar[W]
         hold = hold_input(self.model, self._pd.allocator, x_bar[Q], self._dist)
-        ref[ES] = hold.servo - x_bar[S]
-        np.multiply(self._stage_t, rate, out=self._q_z)
-        self._q_z += ref
+        self._reference(x_bar, target_p, target_q, hold.servo)
+        np.multiply(self._stage_t, self._ref_rate, out=self._q_z)
+        self._q_z += self._ref
         self._q_z *= -self._wz
         lag = self._lag
         np.subtract(u_bar[SERVO_CMD], x_bar[S], out=lag)
@@ -703,6 +704,48 @@ class Mpc:
         self._q_w[:, :4] = self.cfg.w_thrust * (u_bar[THRUST] - hold.thrust)
         self._x_bar[:] = x_bar
         return refresh
+
+    def _reference(self, x_bar: Array, target_p: Array, target_q: Array, servo: Array) -> None:
+        """Write the stages' reference z at t = 0 (self._ref) and its rate over the horizon
+        (self._ref_rate): the target, moving on at its own velocity and body rate, in the chart
+        around x̄, and the servo angles that hold the attitude.
+
+        In that chart the target sits at 2 vec(e), e = q̄* ∘ q_target (w >= 0 side), moving at
+        e_w omega + vec(e) × omega, and its body rate reads R(e) omega in x̄'s frame. Written
+        on Python floats: 12.2 -> 4.6 µs here, against numpy calls on 3- and 4-vectors.
+        """
+        state = x_bar.tolist()
+        vx, vy, vz = state[V]
+        qw, qx, qy, qz = state[Q]
+        wx, wy, wz = state[W]
+        a0, a1, a2, a3 = state[S]
+        s0, s1, s2, s3 = servo.tolist()
+        tw, tx, ty, tz = target_q.tolist()
+        ox, oy, oz = self.motion.rate.tolist()
+        mx, my, mz = self.motion.velocity.tolist()
+        gx, gy, gz = carrot(target_p - x_bar[P], self.cfg.max_position_error_m).tolist()
+        # e = q̄* ∘ q_target, as quat_mul(quat_conj(q̄), q_target) computes it.
+        ew = qw * tw + qx * tx + qy * ty + qz * tz
+        ex = qw * tx - qx * tw - qy * tz + qz * ty
+        ey = qw * ty + qx * tz - qy * tw - qz * tx
+        ez = qw * tz - qx * ty + qy * tx - qz * tw
+        if math.copysign(1.0, ew) < 0.0:
+            ew, ex, ey, ez = -ew, -ex, -ey, -ez
+        rx, ry, rz = _rotated(ew, ex, ey, ez, ox, oy, oz)
+        self._ref[:ES.stop] = [
+            gx, gy, gz,
+            mx - vx, my - vy, mz - vz,
+            2.0 * ex, 2.0 * ey, 2.0 * ez,
+            rx - wx, ry - wy, rz - wz,
+            s0 - a0, s1 - a1, s2 - a2, s3 - a3,
+        ]  # fmt: skip
+        self._ref_rate[:EW.start] = [
+            mx, my, mz,
+            0.0, 0.0, 0.0,
+            ew * ox + (ey * oz - ez * oy),
+            ew * oy + (ez * ox - ex * oz),
+            ew * oz + (ex * oy - ey * ox),
+        ]  # fmt: skip
 
     def _feed_back(self, x: Array) -> None:
         """Start the prepared QP from measured x: z_0 = x ⊟ x̄ (the rotors' thrust: the
@@ -729,13 +772,13 @@ class Mpc:
         """
         if not self._fresh:
             return True
-        lin = self._lin
-        turned = attitude_error(lin[Q], x_bar[Q])
+        tx, ty, tz = attitude_error(self._lin[Q], x_bar[Q]).tolist()
+        change = np.abs(x_bar - self._lin).tolist()  # one call, not three: 10.5 -> 9.0 µs
         moved = max(
-            math.sqrt(turned @ turned),
-            float(np.abs(x_bar[S] - lin[S]).max()),
-            float(np.abs(thrust - self._lin_thrust).max()) / self._thrust_scale,
-            float(np.abs(x_bar[W] - lin[W]).max()) * self.dt,
+            math.sqrt(tx * tx + ty * ty + tz * tz),
+            max(change[S]),
+            max(np.abs(thrust - self._lin_thrust).tolist()) / self._thrust_scale,
+            max(change[W]) * self.dt,
         )
         return moved > self.cfg.relinearize_tolerance
 
@@ -766,6 +809,12 @@ class Mpc:
             return "mpc_failed"
         return None
 
+    def _within_limits(self, u: Array) -> Array:
+        """u (8) clipped to the input bounds in place, NaN kept: np.clip's result in 0.6 µs
+        where np.clip takes 1.5 µs here."""
+        np.maximum(u, self.u_min, out=u)
+        return np.minimum(u, self.u_max, out=u)
+
     def _fallback(self, x: Array, target_p: Array, target_q: Array) -> Array:
         """The cascaded PD controller with static allocation: what flies when the QP cannot."""
         cmd = self._pd.command(x[P], x[V], x[Q], x[W], target_p, target_q)
@@ -785,12 +834,16 @@ def _arguments(x: Array, target_p: Array, target_q: Array) -> tuple[Array, Array
 def _normalised(x: Array, target_p: Array, target_q: Array) -> Array | None:
     """If state and target are finite and hold quaternions that can be normalised: x's
     normalised in place and target_q's unit copy returned; else None."""
-    # One sum is finite only if every term is (finite values so huge that it overflows are
-    # unusable too).
-    if not math.isfinite(float(x.sum() + target_p.sum() + target_q.sum())):
+    # On Python floats, 6.6 -> 2.2 µs here. One sum is finite only if every term is (finite
+    # values so huge that it overflows are unusable too).
+    state, target = x.tolist(), target_q.tolist()
+    if not math.isfinite(sum(state) + sum(target_p.tolist()) + sum(target)):
         return None
-    if not (x[Q] @ x[Q] > 0.25 and target_q @ target_q > 0.25):
+    qw, qx, qy, qz = state[6:10]
+    tw, tx, ty, tz = target
+    q_sq, target_sq = qw * qw + qx * qx + qy * qy + qz * qz, tw * tw + tx * tx + ty * ty + tz * tz
+    if not (q_sq > 0.25 and target_sq > 0.25):
         return None
-    x[Q] /= math.sqrt(x[Q] @ x[Q])
-    unit_q: Array = target_q / math.sqrt(target_q @ target_q)
-    return unit_q
+    x[Q] /= math.sqrt(q_sq)
+    length = math.sqrt(target_sq)
+    return np.array([tw / length, tx / length, ty / length, tz / length])
