@@ -114,6 +114,37 @@ def test_lead_adds_time_constant_times_rate_of_the_setpoints() -> None:
     )
 
 
+def test_float_allocation_equals_numpys_vector_form() -> None:
+    # allocate works on Python floats past the pseudo-inverse; numpy's formulas, to the bit.
+    allocator, af = Allocator(AIRFRAME), AIRFRAME
+    pinv = np.linalg.pinv(wrench_matrix(AIRFRAME))
+    rng = np.random.default_rng(15)
+    saturated = 0
+    for _ in range(300):
+        force = rng.normal(scale=(5.0, 5.0, 15.0)) + np.array([0.0, 0.0, MG])
+        torque = rng.normal(size=3)
+        rate = rng.normal(scale=20.0, size=3) if rng.uniform() < 0.7 else None
+        forces = pinv @ np.concatenate((force, torque))
+        thrust = np.hypot(forces[:4], forces[4:])
+        servo = np.arctan2(forces[:4], forces[4:])
+        if rate is not None:
+            d_forces = pinv[:, :3] @ rate
+            norm = np.maximum(thrust, 1e-6)
+            lead = forces[:4] * d_forces[:4] + forces[4:] * d_forces[4:]
+            turn = forces[4:] * d_forces[:4] - forces[:4] * d_forces[4:]
+            thrust = thrust + af.rotor_tau * lead / norm
+            servo = servo + af.servo_tau * turn / norm**2
+        clipped = np.clip(thrust, af.thrust_min, af.thrust_max)
+        clipped_servo = np.clip(servo, af.servo_min, af.servo_max)
+        out = allocator.allocate(force, torque, rate)
+        np.testing.assert_array_equal(out.thrust, clipped)
+        np.testing.assert_array_equal(out.servo, clipped_servo)
+        hit = bool(np.any(clipped != thrust) or np.any(clipped_servo != servo))
+        assert out.valid and out.saturated == hit
+        saturated += hit
+    assert 0 < saturated < 300  # both branches seen
+
+
 def test_attitude_error_is_the_body_rotation_to_the_target_the_short_way() -> None:
     q = quat_from_axis_angle((0.0, 0.0, 1.0), 0.5)
     target = quat_from_axis_angle((0.0, 0.0, 1.0), 0.5 + 0.3)

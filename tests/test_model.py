@@ -20,7 +20,7 @@ from teleopd.control.model import (
     discretize,
     expm,
 )
-from teleopd.geometry import quat_from_axis_angle
+from teleopd.geometry import quat_conj, quat_from_axis_angle, quat_mul, quat_to_matrix
 
 ROBOT = RobotConfig()
 MODEL = RobotModel(ROBOT)
@@ -68,6 +68,25 @@ def test_rotor_one_tilted_a_quarter_turn_pushes_along_its_tangent() -> None:
     tangent = np.array([0.1950, -0.1948, 0.0]) / norm
     wrench = MODEL.wrench(np.array([10.0, 0.0, 0.0, 0.0]), np.array([0.5 * math.pi, 0, 0, 0]))
     assert np.allclose(wrench[:3], 10.0 * tangent)
+
+
+def numpy_rates(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """x-dot written with numpy's vector operations, independently of RobotModel.rates."""
+    q, w, a = x[6:10], x[10:13], x[13:17]
+    wrench = MODEL.wrench(u[:4], a)
+    inertia = MODEL.inertia
+    accel = quat_to_matrix(q) @ wrench[:3] / MODEL.mass - np.array([0.0, 0.0, 9.798])
+    q_rate = 0.5 * quat_mul(q, np.concatenate(([0.0], w)))
+    w_rate = (wrench[3:] - np.cross(w, inertia * w)) / inertia
+    return np.concatenate((x[3:6], accel, q_rate, w_rate, (u[4:] - a) / 0.0859))
+
+
+def test_float_dynamics_equal_numpys_vector_form_at_random_states() -> None:
+    # rates runs on Python floats for numpy arrays; it must be the same function.
+    rng = np.random.default_rng(13)
+    for _ in range(200):
+        x, u = random_point(rng)
+        assert np.allclose(MODEL.dynamics(x, u), numpy_rates(x, u), rtol=1e-13, atol=1e-13)
 
 
 def test_free_fall_is_a_parabola() -> None:
@@ -153,6 +172,16 @@ def test_chart_round_trip_and_a_quarter_turn() -> None:
     pitched = quat_from_axis_angle((0.0, 1.0, 0.0), 0.5 * math.pi)
     assert np.allclose(attitude_error(np.array([1.0, 0, 0, 0]), pitched), [0, math.sqrt(2), 0])
     assert np.allclose(attitude_error(pitched, -pitched), 0.0)  # q and -q are one attitude
+
+
+def test_attitude_error_is_twice_the_vector_of_the_quaternion_difference() -> None:
+    rng = np.random.default_rng(14)
+    for _ in range(200):
+        q_bar, q = rng.normal(size=(2, 4))
+        q_bar, q = q_bar / np.linalg.norm(q_bar), q / np.linalg.norm(q)
+        diff = quat_mul(quat_conj(q_bar), q)
+        expected = 2.0 * math.copysign(1.0, diff[0]) * diff[1:]
+        assert np.allclose(attitude_error(q_bar, q), expected, rtol=0.0, atol=1e-15)
 
 
 def test_discretization_is_the_exact_zero_order_hold() -> None:

@@ -15,12 +15,14 @@ rotors by their time constants along that rotation, which keeps a 90° pitch-up 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from teleopd.config import FallbackConfig, RobotConfig
 from teleopd.control.airframe import Airframe, Array
+from teleopd.control.model import cross3
 from teleopd.geometry import (
     all_finite,
     euler_to_quat,
@@ -65,6 +67,8 @@ class Allocator:
         self._pinv = np.linalg.pinv(self.matrix)
         self._wrench = np.empty(6)
         self._forces = np.empty(8)
+        self._tangential, self._vertical = self._forces[:4], self._forces[4:]
+        self._pinv_force = self._pinv[:, :3]
         self._rates = np.empty(8)
         self._hover_thrust = np.full(4, airframe.mass * airframe.gravity / 4.0)
         np.clip(self._hover_thrust, airframe.thrust_min, airframe.thrust_max, self._hover_thrust)
@@ -77,25 +81,32 @@ class Allocator:
         reach the setpoints that the turning body is about to need.
         """
         af = self.airframe
-        if not (all_finite(force) and all_finite(torque)):
+        # The 4-vector arithmetic in Python floats, numpy's calls costing more than their work
+        # at this size: 16 → 5.5 µs, 22 → 9 µs with force_rate.
+        if not all(map(math.isfinite, force.tolist() + torque.tolist())):
             return Allocation(self._hover_thrust.copy(), np.zeros(4), valid=False, saturated=False)
         self._wrench[:3], self._wrench[3:] = force, torque
         np.matmul(self._pinv, self._wrench, out=self._forces)
-        tangential, vertical = self._forces[:4], self._forces[4:]
-        raw_thrust = np.hypot(tangential, vertical)
-        raw_servo = np.arctan2(tangential, vertical)
+        tangential, vertical = self._tangential, self._vertical
+        raw_thrust = np.hypot(tangential, vertical).tolist()
+        raw_servo = np.arctan2(tangential, vertical).tolist()
         if force_rate is not None and all_finite(force_rate):
-            np.matmul(self._pinv[:, :3], force_rate, out=self._rates)
-            d_tangential, d_vertical = self._rates[:4], self._rates[4:]
-            norm = np.maximum(raw_thrust, 1e-6)  # d/dt of hypot and atan2, safe at zero
-            raw_thrust += af.rotor_tau * (tangential * d_tangential + vertical * d_vertical) / norm
-            raw_servo += (
-                af.servo_tau * (vertical * d_tangential - tangential * d_vertical) / norm**2
-            )
-        thrust = np.clip(raw_thrust, af.thrust_min, af.thrust_max)
-        servo = np.clip(raw_servo, af.servo_min, af.servo_max)
-        saturated = bool(np.any(thrust != raw_thrust) or np.any(servo != raw_servo))
-        return Allocation(thrust, servo, valid=True, saturated=saturated)
+            np.matmul(self._pinv_force, force_rate, out=self._rates)
+            forces, rates = self._forces.tolist(), self._rates.tolist()
+            for i in range(4):
+                ft, fv, d_ft, d_fv = forces[i], forces[4 + i], rates[i], rates[4 + i]
+                norm = max(raw_thrust[i], 1e-6)  # d/dt of hypot and atan2, safe at zero
+                raw_thrust[i] += af.rotor_tau * (ft * d_ft + fv * d_fv) / norm
+                raw_servo[i] += af.servo_tau * (fv * d_ft - ft * d_fv) / (norm * norm)
+        thrust = _clip(raw_thrust, af.thrust_min, af.thrust_max)
+        servo = _clip(raw_servo, af.servo_min, af.servo_max)
+        saturated = thrust != raw_thrust or servo != raw_servo
+        return Allocation(np.array(thrust), np.array(servo), valid=True, saturated=saturated)
+
+
+def _clip(values: list[float], low: float, high: float) -> list[float]:
+    """Each value clipped to [low, high], as np.clip does it (on four floats 1.7 → 0.3 µs)."""
+    return [low if v < low else high if v > high else v for v in values]
 
 
 def attitude_error(q: Array, target_q: Array) -> Array:
@@ -110,7 +121,7 @@ def yaw_only(q: Array) -> Array:
 
 def _clip_norm(v: Array, limit: float) -> Array:
     """v scaled down to norm limit if it is longer."""
-    norm = float(np.linalg.norm(v))
+    norm = math.sqrt(v @ v)  # np.linalg.norm's own formula: 1.0 → 0.6 µs
     return v * (limit / norm) if norm > limit else v
 
 
@@ -135,9 +146,10 @@ class PdController:
         force = quat_to_matrix(q).T @ (af.mass * (accel + af.gravity * _Z))
         alpha = g.kp_attitude_1_s2 * attitude_error(q, target_q) - g.kd_attitude_1_s * omega
         alpha = _clip_norm(alpha, g.max_angular_accel_rad_s2)
-        torque = af.inertia * alpha + np.cross(omega, af.inertia * omega)
+        # cross3, not np.cross: the same products at a twentieth of the time (command: 61 → 31 µs).
+        torque = af.inertia * alpha + cross3(omega, af.inertia * omega)
         # A world-fixed force seen from the turning body rotates at -omega: the actuators' lead.
-        return self.allocator.allocate(force, torque, np.cross(force, omega))
+        return self.allocator.allocate(force, torque, cross3(force, omega))
 
     def level_hover(
         self, p: Array, v: Array, q: Array, omega: Array, target_p: Array
@@ -154,7 +166,7 @@ class PdController:
         weight = af.mass * af.gravity
         low, high = LEVEL_HOVER_THRUST_BAND
         total, base = float(np.sum(command.thrust)), float(np.sum(hover.thrust))
-        bound = float(np.clip(total, low * weight, high * weight))
+        bound = min(max(total, low * weight), high * weight)  # np.clip's: 2.4 → 0.2 µs
         if total == bound:
             return command
         # The command's share of the blend; 0 (the hover) if even that is off the band (a

@@ -61,12 +61,16 @@ Vec = Any
 
 @dataclass(frozen=True)
 class Ops:
-    """What RobotModel.rates needs beyond indexing and arithmetic, so numpy and CasADi share it."""
+    """The backend of RobotModel.rates, which is written in scalars so numpy and CasADi share it.
 
-    cos: Callable[[Vec], Vec]
+    Scalar arithmetic serves both: Python floats are 3-5x faster than numpy's calls on 3- and
+    4-vectors, and CasADi SX scalars build the same expression.
+    """
+
+    cos: Callable[[Vec], Vec]  # of one scalar
     sin: Callable[[Vec], Vec]
-    cross: Callable[[Vec, Vec], Vec]  # of two 3-vectors
-    stack: Callable[[Sequence[Vec]], Vec]  # one vector of scalars and vectors, in order
+    split: Callable[[Vec], Sequence[Vec]]  # a vector into its scalars
+    stack: Callable[[Sequence[Vec]], Vec]  # scalars into one vector, in order
 
 
 def cross3(a: Array, b: Array) -> Array:
@@ -76,23 +80,25 @@ def cross3(a: Array, b: Array) -> Array:
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
-NUMPY_OPS = Ops(np.cos, np.sin, cross3, np.hstack)
+NUMPY_OPS = Ops(math.cos, math.sin, np.ndarray.tolist, np.array)
+"""Ops of numpy arrays: rates computes on their components as Python floats."""
 
 
 def skew(v: Array) -> Array:
     """Cross-product matrix [v]x, so that skew(v) @ w == cross(v, w)."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    x, y, z = v.tolist()
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def quat_left_vec(q: Array) -> Array:
     """(4, 3) matrix L with q ∘ (0, w) == L @ w (the vector columns of left multiplication)."""
-    qw, qx, qy, qz = q
+    qw, qx, qy, qz = q.tolist()  # floats: 1.9 → 1.3 µs
     return np.array([[-qx, -qy, -qz], [qw, -qz, qy], [qz, qw, -qx], [-qy, qx, qw]])
 
 
 def _quat_right_pure(w: Array) -> Array:
     """(4, 4) matrix M with q ∘ (0, w) == M @ q (right multiplication by a pure quaternion)."""
-    wx, wy, wz = w
+    wx, wy, wz = w.tolist()
     return np.array(
         [[0.0, -wx, -wy, -wz], [wx, 0.0, wz, -wy], [wy, -wz, 0.0, wx], [wz, wy, -wx, 0.0]]
     )
@@ -104,8 +110,8 @@ def _rotate_jacobian(q: Array, f: Array) -> Array:
     Columns: d/dw = 2 u x f and d/du = 2 ((u.f) I + u f' - 2 f u' - w [f]x), written out in
     scalars because numpy's per-call overhead dominates at this size.
     """
-    w, x, y, z = (float(c) for c in q)
-    fx, fy, fz = (float(c) for c in f)
+    w, x, y, z = q.tolist()
+    fx, fy, fz = f.tolist()
     d = x * fx + y * fy + z * fz
     return 2.0 * np.array(
         [
@@ -133,8 +139,18 @@ def _rotate_jacobian(q: Array, f: Array) -> Array:
 
 def attitude_error(q_bar: Array, q: Array) -> Array:
     """The attitude chart dtheta = 2 vec(q̄* ∘ q) (3,), body frame of q̄, on the w >= 0 side."""
-    # vec(q̄* ∘ q) = L(q̄)' q and its w part is q̄ . q, L as in quat_left_vec.
-    return math.copysign(2.0, float(q_bar @ q)) * (quat_left_vec(q_bar).T @ q)
+    # vec(q̄* ∘ q) = L(q̄)' q and its w part is q̄ . q, L as in quat_left_vec; written out in
+    # Python floats (4.2 → 1.0 µs), so the sums round apart from numpy's BLAS (~1e-16).
+    bw, bx, by, bz = q_bar.tolist()
+    w, x, y, z = q.tolist()
+    two = math.copysign(2.0, bw * w + bx * x + by * y + bz * z)
+    return np.array(
+        [
+            two * (bw * x - bx * w + bz * y - by * z),
+            two * (bw * y - by * w + bx * z - bz * x),
+            two * (bw * z - bz * w + by * x - bx * y),
+        ]
+    )
 
 
 class RobotModel:
@@ -155,9 +171,11 @@ class RobotModel:
         for i, one in enumerate(np.eye(4)):
             self._wz[:, i] = np.concatenate(af.wrench(one, np.zeros(4)))
             self._wt[:, i] = np.concatenate(af.wrench(one, 0.5 * math.pi * one))
+        # The same as rows of Python floats, [Wz Wt] (6, 8), with the inertia: what rates uses.
+        self._wrench_rows = tuple(map(tuple, np.hstack((self._wz, self._wt)).tolist()))
+        self._inertia = tuple(self.inertia.tolist())
         # The constant parts of A and B: p-dot = v and the servo lag.
         self._inv_inertia = 1.0 / self.inertia[:, None]
-        self._gravity_z = np.array([0.0, 0.0, self.gravity])
         self._a_const = np.zeros((STATE_DIM, STATE_DIM))
         self._a_const[P, V] = np.eye(3)
         self._a_const[S, S] = -np.eye(4) / self.servo_tau
@@ -196,19 +214,46 @@ class RobotModel:
         """x-dot (17) for state x and input u, with ops' backend (numpy or CasADi symbols).
 
         The one definition of the dynamics: RobotModel.dynamics evaluates it on numpy arrays
-        and the reference NMPC on CasADi columns. Rotation and quaternion rate are written with
-        cross products, R(q) f = f + q_w t + vec(q) × t with t = 2 vec(q) × f.
+        (as Python floats, 16.5 → 3.4 µs) and the reference NMPC on CasADi columns. Rotation and
+        quaternion rate are written with cross products, R(q) f = f + q_w k + vec(q) × k with
+        k = 2 vec(q) × f.
         """
-        q, w, a, thrust = x[Q], x[W], x[S], u[THRUST]
-        wrench = self._wz @ (thrust * ops.cos(a)) + self._wt @ (thrust * ops.sin(a))
-        force, vec = wrench[0:3], q[1:4]
-        turn = 2.0 * ops.cross(vec, force)
-        accel = (force + q[0] * turn + ops.cross(vec, turn)) / self.mass - self._gravity_z
-        q_rate_w = -0.5 * (vec[0] * w[0] + vec[1] * w[1] + vec[2] * w[2])
-        q_rate_vec = 0.5 * (q[0] * w + ops.cross(vec, w))
-        w_rate = (wrench[3:6] - ops.cross(w, self.inertia * w)) / self.inertia
-        a_rate = (u[SERVO_CMD] - a) / self.servo_tau
-        return ops.stack([x[V], accel, q_rate_w, q_rate_vec, w_rate, a_rate])
+        _, _, _, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, a0, a1, a2, a3 = ops.split(x)
+        t0, t1, t2, t3, c0, c1, c2, c3 = ops.split(u)
+        cos, sin = ops.cos, ops.sin
+        z0, z1, z2, z3 = t0 * cos(a0), t1 * cos(a1), t2 * cos(a2), t3 * cos(a3)
+        s0, s1, s2, s3 = t0 * sin(a0), t1 * sin(a1), t2 * sin(a2), t3 * sin(a3)
+        # The body wrench [Wz Wt] [T cos(a), T sin(a)]: each 4-term sum paired as OpenBLAS
+        # pairs numpy's 6x4 product here, so it equals RobotModel.wrench's (else to rounding).
+        fx, fy, fz, mx, my, mz = [
+            ((r0 * z0 + r2 * z2) + (r1 * z1 + r3 * z3))
+            + ((r4 * s0 + r6 * s2) + (r5 * s1 + r7 * s3))
+            for r0, r1, r2, r3, r4, r5, r6, r7 in self._wrench_rows
+        ]
+        kx, ky, kz = 2.0 * (qy * fz - qz * fy), 2.0 * (qz * fx - qx * fz), 2.0 * (qx * fy - qy * fx)
+        m, (jx, jy, jz), tau = self.mass, self._inertia, self.servo_tau
+        hx, hy, hz = jx * wx, jy * wy, jz * wz  # the angular momentum
+        return ops.stack(
+            [
+                vx,
+                vy,
+                vz,
+                (fx + qw * kx + (qy * kz - qz * ky)) / m,
+                (fy + qw * ky + (qz * kx - qx * kz)) / m,
+                (fz + qw * kz + (qx * ky - qy * kx)) / m - self.gravity,
+                -0.5 * (qx * wx + qy * wy + qz * wz),
+                0.5 * (qw * wx + (qy * wz - qz * wy)),
+                0.5 * (qw * wy + (qz * wx - qx * wz)),
+                0.5 * (qw * wz + (qx * wy - qy * wx)),
+                (mx - (wy * hz - wz * hy)) / jx,
+                (my - (wz * hx - wx * hz)) / jy,
+                (mz - (wx * hy - wy * hx)) / jz,
+                (c0 - a0) / tau,
+                (c1 - a1) / tau,
+                (c2 - a2) / tau,
+                (c3 - a3) / tau,
+            ]
+        )
 
     def rotor_rates(self, thrust: Vec, u: Vec) -> Vec:
         """Rotor thrust rates (4): each rotor's thrust lags its command u[THRUST] first-order.
@@ -261,7 +306,7 @@ class RobotModel:
 
     def local(self, x_bar: Array, x: Array) -> Array:
         """Error state z = x ⊟ x̄ (16) of state x around x̄."""
-        z = x[_ERROR_ROWS] - x_bar[_ERROR_ROWS]
+        z = (x - x_bar)[_ERROR_ROWS]
         z[ETH] = attitude_error(x_bar[Q], x[Q])
         return z
 

@@ -82,10 +82,10 @@ def _layout(n: int) -> dict[str, slice]:
 
 
 def casadi_ops() -> Ops:
-    """The Ops of CasADi symbols, for RobotModel.rates."""
+    """The Ops of CasADi symbols, for RobotModel.rates: a column splits into SX/MX scalars."""
     import casadi as ca
 
-    return Ops(ca.cos, ca.sin, ca.cross, lambda parts: ca.vertcat(*parts))
+    return Ops(ca.cos, ca.sin, ca.vertsplit, lambda parts: ca.vertcat(*parts))
 
 
 class ReferenceNmpc:
