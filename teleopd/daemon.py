@@ -261,8 +261,8 @@ class Daemon:
             self.notifier.notify(STATUS=result.mode)
 
     def _control_tick(self, now: float, deadline: float, missed: int) -> None:
-        """One setpoint out; then the link faults, the mode tick when due, the phase lock, the
-        next tick's preparation; stats; the systemd watchdog."""
+        """One setpoint out; then, when due, the link faults and the mode tick that acts on them;
+        the phase lock, the next tick's preparation; stats; the systemd watchdog."""
         self.stats.control_ticks += 1
         lock = self.phase_lock
         scheduled = deadline if lock is None else lock.scheduled(deadline)
@@ -276,9 +276,9 @@ class Daemon:
             if self._mocap_arrival is not None:
                 self.stats.latency.add(sent - self._mocap_arrival)
                 self._mocap_arrival = None
-        self._update_link_faults(now)  # the setpoint does not read them; the mode tick does
         late = deadline - self._mode_due + MODE_DUE_SLACK_S
         if late >= 0.0:
+            self._update_link_faults(now)  # the setpoint does not read them; the mode tick does
             self._mode_tick(now)
             self._mode_due += self._mode_period_s * (1 + math.floor(late / self._mode_period_s))
         if lock is not None:
