@@ -49,13 +49,14 @@ from numpy.typing import NDArray
 from teleopd.config import EstimationConfig
 from teleopd.geometry import (
     IDENTITY_Q,
+    Quat,
     all_finite,
     is_unit_quat,
-    quat_conj,
-    quat_exp,
-    quat_log,
-    quat_mul,
-    quat_normalize,
+    is_unit_quat_f,
+    quat_exp_f,
+    quat_log_f,
+    quat_mul_f,
+    quat_normalize_f,
 )
 
 Array = NDArray[np.float64]
@@ -66,7 +67,9 @@ _VALUE, _RATE = 0, 1  # the rows a measurement updates
 # them. This runs on every mocap frame and IMU sample, where numpy's calls on 3x3 arrays cost
 # most: one frame's whole path (decode to estimate) took 144 µs with the caches flushed between
 # frames, as in the daemon, against 123 µs so (84 -> 80 µs hot); the covariances alone, on
-# floats before the state, had cut it from 182 µs.
+# floats before the state, had cut it from 182 µs. The axes are written out rather than zipped
+# (a comprehension is a function call in Python 3.11), and the attitude reference is floats too:
+# on_mocap 25.6 -> 9.0 µs a frame, predict 9.0 -> 4.5 µs.
 Covariance = tuple[float, float, float, float, float, float]
 Vec3 = list[float]
 
@@ -154,7 +157,7 @@ class _KinematicFilter:
         dt^2/2], [., ., dt]].
         """
         h = 0.5 * dt * dt
-        self.value, self.rate = self._ahead(dt)
+        self.value, self.rate = self.extrapolate(dt)
         a, b, c, e, f, i = self.cov
         r0, r1, r2 = a + dt * b + h * c, b + dt * e + h * f, c + dt * f + h * i  # row 0 of F P
         r11, r12 = e + dt * f, f + dt * i  # row 1 of F P, past its first column
@@ -169,17 +172,14 @@ class _KinematicFilter:
             i + psd * dt,
         )
 
-    def extrapolate(self, dt: float) -> tuple[Array, Array]:
+    def extrapolate(self, dt: float) -> tuple[Vec3, Vec3]:
         """Value and rate dt seconds ahead at constant rate' (the filter is unchanged)."""
-        value, rate = self._ahead(dt)
-        return np.array(value), np.array(rate)
-
-    def _ahead(self, dt: float) -> tuple[Vec3, Vec3]:
-        """Value and rate dt seconds ahead at constant rate'."""
         h = 0.5 * dt * dt
-        rows = zip(self.value, self.rate, self.rate2, strict=True)
-        value = [p + dt * v + h * acc for p, v, acc in rows]
-        return value, [v + dt * acc for v, acc in zip(self.rate, self.rate2, strict=True)]
+        p0, p1, p2 = self.value
+        v0, v1, v2 = self.rate
+        a0, a1, a2 = self.rate2
+        value = [p0 + dt * v0 + h * a0, p1 + dt * v1 + h * a1, p2 + dt * v2 + h * a2]
+        return value, [v0 + dt * a0, v1 + dt * a1, v2 + dt * a2]
 
     def update_value(self, innovation: Vec3, variance: float, interval: float) -> Outcome:
         """Gate and fuse a value measurement taken interval s after the previous one.
@@ -190,8 +190,10 @@ class _KinematicFilter:
         none agreed for ``restart_after_s``, restarts the filter on it (on probation as well).
         """
         self.since_agreed_s += interval
-        innovation = [d - o for d, o in zip(innovation, self.offset, strict=True)]
-        offset = math.hypot(*self.offset)
+        d0, d1, d2 = innovation
+        o0, o1, o2 = self.offset
+        innovation = [d0 - o0, d1 - o1, d2 - o2]
+        offset = math.hypot(o0, o1, o2)
         if offset > 0.0:
             k = min(1.0, self._slew * interval / offset)
             step = [k * o for o in self.offset]
@@ -202,7 +204,8 @@ class _KinematicFilter:
         if size <= self._gate_sigma * math.sqrt(s) + self._max_rate_change * interval**2:
             self._fuse(_VALUE, innovation, size, s, interval)
             self._outliers = 0
-            self._probation = max(0, self._probation - 1)
+            if self._probation:
+                self._probation -= 1
             self.since_agreed_s = 0.0
             return "fused"
         if self._probation or self.since_agreed_s > self._restart_after_s:
@@ -250,14 +253,19 @@ class _KinematicFilter:
         rate_step = g1 * size
         limit = self._max_rate_change * interval
         scale = limit / rate_step if rate_step > limit and not self._probation else 1.0
-        scaled = [scale * d for d in innovation]
-        self.value = [p + g0 * d for p, d in zip(self.value, scaled, strict=True)]
-        self.rate = [v + g1 * d for v, d in zip(self.rate, scaled, strict=True)]
-        self.rate2 = [acc + g2 * d for acc, d in zip(self.rate2, scaled, strict=True)]
-        rate2 = math.hypot(*self.rate2)
+        d0, d1, d2 = innovation
+        d0, d1, d2 = scale * d0, scale * d1, scale * d2
+        p0, p1, p2 = self.value
+        v0, v1, v2 = self.rate
+        a0, a1, a2 = self.rate2
+        self.value = [p0 + g0 * d0, p1 + g0 * d1, p2 + g0 * d2]
+        self.rate = [v0 + g1 * d0, v1 + g1 * d1, v2 + g1 * d2]
+        a0, a1, a2 = a0 + g2 * d0, a1 + g2 * d1, a2 + g2 * d2
+        rate2 = math.hypot(a0, a1, a2)
         if rate2 > self._max_rate_change:
             shrink = self._max_rate_change / rate2
-            self.rate2 = [acc * shrink for acc in self.rate2]
+            a0, a1, a2 = a0 * shrink, a1 * shrink, a2 * shrink
+        self.rate2 = [a0, a1, a2]
         # P <- P - g k': each entry once, so it stays symmetric
         self.cov = (a - g0 * k0, b - g0 * k1, c - g0 * k2, e - g1 * k1, f - g1 * k2, i - g2 * k2)
 
@@ -287,7 +295,7 @@ class Estimator:
             (c.mocap_attitude_std_rad, c.initial_rate_std_rad_s),
             c.max_extrapolation_s,
         )
-        self._q = IDENTITY_Q.copy()  # attitude reference at _t_attitude
+        self._q: Quat = (1.0, 0.0, 0.0, 0.0)  # attitude reference at _t_attitude
         self._t_mocap = -math.inf  # newest mocap sample used (the position filter's time)
         self._t_imu = -math.inf  # newest IMU sample used
         self._t_attitude = -math.inf  # the attitude filter's time: newest sample of either stream
@@ -313,13 +321,19 @@ class Estimator:
 
     def _fold_attitude(self) -> None:
         """Move the filter's small rotation δθ into the reference quaternion (δθ -> 0)."""
-        self._q = quat_normalize(quat_mul(self._q, quat_exp(self._attitude.value)))
+        self._q = quat_normalize_f(quat_mul_f(self._q, quat_exp_f(self._attitude.value)))
         self._attitude.value = [0.0, 0.0, 0.0]
 
     def on_mocap(self, t_sample: float, p: Array, q: Array) -> bool:
         """Fuse a mocap pose (world p, body->world q) sampled at t_sample; False unless all used."""
         p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
-        if not (math.isfinite(t_sample) and p.shape == (3,) and all_finite(p) and is_unit_quat(q)):
+        if not (
+            math.isfinite(t_sample)
+            and p.shape == (3,)
+            and q.shape == (4,)
+            and all(map(math.isfinite, position := p.tolist()))
+            and is_unit_quat_f(attitude := q.tolist())
+        ):
             self.stats.invalid += 1
             return False
         if not self._fresh(t_sample, self._t_mocap):
@@ -327,30 +341,31 @@ class Estimator:
         self.stats.mocap_used += 1
         c = self.config
         if not self._started:
-            self._position.start(p.tolist())
+            self._position.start(position)
             self._attitude.start([0.0, 0.0, 0.0])
-            self._q = quat_normalize(q)
+            self._q = quat_normalize_f(attitude)
             self._t_mocap = self._t_imu = self._t_attitude = t_sample
             self._started = True
             return True
         interval = t_sample - self._t_mocap
         self._t_mocap = t_sample
         self._position.propagate(interval)
-        outcomes = [
-            self._position.update_value(
-                [m - e for m, e in zip(p.tolist(), self._position.value, strict=True)],
-                c.mocap_position_std_m**2,
-                interval,
-            )
-        ]
+        x, y, z = position
+        e0, e1, e2 = self._position.value
+        moved = self._position.update_value(
+            [x - e0, y - e1, z - e2], c.mocap_position_std_m**2, interval
+        )
         self._propagate_attitude(t_sample)
         back_s = t_sample - self._t_attitude
-        back = quat_exp([back_s * w for w in self._attitude.rate])
-        innovation = quat_log(quat_mul(quat_conj(quat_mul(self._q, back)), q)).tolist()
-        outcomes.append(
-            self._attitude.update_value(innovation, c.mocap_attitude_std_rad**2, interval)
-        )
+        r0, r1, r2 = self._attitude.rate
+        rolled = quat_exp_f((back_s * r0, back_s * r1, back_s * r2))
+        pw, px, py, pz = quat_mul_f(self._q, rolled)  # the attitude at t_sample
+        innovation = list(quat_log_f(quat_mul_f((pw, -px, -py, -pz), attitude)))
+        turned = self._attitude.update_value(innovation, c.mocap_attitude_std_rad**2, interval)
         self._fold_attitude()
+        if moved == turned == "fused":
+            return True
+        outcomes = (moved, turned)
         self.stats.outliers += outcomes.count("outlier")
         self.stats.reacquired += outcomes.count("reacquired")
         self.stats.restarts += outcomes.count("restarted")
@@ -394,7 +409,8 @@ class Estimator:
         age = now - self._t_mocap
         p, v = self._position.extrapolate(min(max(age, 0.0), horizon))
         rotation, omega = self._attitude.extrapolate(min(max(now - self._t_attitude, 0.0), horizon))
-        q = quat_normalize(quat_mul(self._q, quat_exp(rotation)))
+        q = quat_normalize_f(quat_mul_f(self._q, quat_exp_f(rotation)))
         agreed = age + max(self._position.since_agreed_s, self._attitude.since_agreed_s)
         disagreeing = self._position.disagreeing or self._attitude.disagreeing
-        return State(now, p, v, q, omega, agreed <= horizon and not disagreeing, agreed)
+        valid = agreed <= horizon and not disagreeing
+        return State(now, np.array(p), np.array(v), np.array(q), np.array(omega), valid, agreed)

@@ -7,11 +7,17 @@ Hamilton convention, as the paper's ``^W_B q``). The world frame is Z-up (ENU-li
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 Array = NDArray[np.float64]
+Quat = tuple[float, float, float, float]
+"""A quaternion as Python floats (w, x, y, z). The *_f functions take and give floats, for
+callers that keep them (the estimator, the mocap client): quat_mul 0.91 -> 0.27 µs, quat_normalize
+0.66 -> 0.18, quat_exp and quat_log 0.66 -> 0.21 µs here; the array functions wrap them."""
+Vec3f = tuple[float, float, float]
 
 IDENTITY_Q: Array = np.array([1.0, 0.0, 0.0, 0.0])
 
@@ -46,15 +52,18 @@ def _floats(v: ArrayLike) -> list[float]:
 
 def quat_mul(a: ArrayLike, b: ArrayLike) -> Array:
     """Hamilton product a ∘ b (apply b, then a)."""
-    aw, ax, ay, az = _floats(a)
-    bw, bx, by, bz = _floats(b)
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
+    return np.array(quat_mul_f(_floats(a), _floats(b)))
+
+
+def quat_mul_f(a: Sequence[float], b: Sequence[float]) -> Quat:
+    """quat_mul on Python floats."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
     )
 
 
@@ -66,21 +75,29 @@ def quat_conj(q: ArrayLike) -> Array:
 
 def quat_normalize(q: ArrayLike) -> Array:
     """Unit quaternion with non-negative w; raises ValueError for a zero or non-finite input."""
-    w, x, y, z = components = _floats(q)
+    return np.array(quat_normalize_f(_floats(q)))
+
+
+def quat_normalize_f(q: Sequence[float]) -> Quat:
+    """quat_normalize on Python floats (ValueError for a zero or non-finite input)."""
+    w, x, y, z = q
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if not math.isfinite(n) or n < 1e-9:
-        raise ValueError(f"cannot normalise quaternion {components}")
+        raise ValueError(f"cannot normalise quaternion {list(q)}")
     if w < 0.0:
         n = -n
-    return np.array((w / n, x / n, y / n, z / n))
+    return (w / n, x / n, y / n, z / n)
 
 
 def is_unit_quat(q: ArrayLike, tol: float = 1e-3) -> bool:
     """True if q is finite and its norm is 1 within tol."""
     q = np.asarray(q, dtype=float)
-    if q.shape != (4,):
-        return False
-    n = norm(q)  # NaN or inf if any component is
+    return q.shape == (4,) and is_unit_quat_f(q.tolist(), tol)
+
+
+def is_unit_quat_f(q: Sequence[float], tol: float = 1e-3) -> bool:
+    """is_unit_quat on four Python floats."""
+    n = math.hypot(*q)  # NaN or inf if any component is
     return math.isfinite(n) and abs(n - 1.0) < tol
 
 
@@ -136,26 +153,36 @@ def quat_from_axis_angle(axis: ArrayLike, angle_rad: float) -> Array:
 
 def quat_exp(rotation: ArrayLike) -> Array:
     """Unit quaternion of a rotation vector (axis × angle, rad)."""
-    x, y, z = _floats(rotation)
+    return np.array(quat_exp_f(_floats(rotation)))
+
+
+def quat_exp_f(rotation: Sequence[float]) -> Quat:
+    """quat_exp on Python floats."""
+    x, y, z = rotation
     angle = math.sqrt(x * x + y * y + z * z)
     half = 0.5 * angle
     scale = 0.5 if angle < 1e-12 else math.sin(half) / angle
-    return np.array((math.cos(half), scale * x, scale * y, scale * z))
+    return (math.cos(half), scale * x, scale * y, scale * z)
 
 
 def quat_log(q: ArrayLike) -> Array:
     """Rotation vector (axis × angle in [0, π], rad) of a unit quaternion, the short way round."""
-    w, x, y, z = _floats(q)
+    return np.array(quat_log_f(_floats(q)))
+
+
+def quat_log_f(q: Sequence[float]) -> Vec3f:
+    """quat_log on Python floats."""
+    w, x, y, z = q
     if w < 0.0:
         w, x, y, z = -w, -x, -y, -z
     sin_half = math.sqrt(x * x + y * y + z * z)
     scale = 2.0 if sin_half < 1e-12 else 2.0 * math.atan2(sin_half, w) / sin_half
-    return np.array((scale * x, scale * y, scale * z))
+    return (scale * x, scale * y, scale * z)
 
 
 def quat_to_euler(q: ArrayLike) -> Array:
     """Roll, pitch, yaw in radians (intrinsic Z-Y-X), for display and alignment checks."""
-    w, x, y, z = quat_normalize(q)
+    w, x, y, z = quat_normalize_f(_floats(q))  # floats, not numpy scalars: 2.5 -> 1.0 µs
     sin_pitch = 2.0 * (w * y - z * x)
     if abs(sin_pitch) > 1.0 - 1e-9:  # gimbal lock (the robot at the valve): report it as yaw
         return np.array(
@@ -179,8 +206,8 @@ def euler_to_quat(roll: float, pitch: float, yaw: float) -> Array:
 
 
 def _quarter_turn_about_x(
-    position: ArrayLike, quaternion: ArrayLike, up_axis: str, sign: float
-) -> tuple[Array, Array]:
+    position: Sequence[float], quaternion: Sequence[float], up_axis: str, sign: float
+) -> tuple[Vec3f, Quat]:
     """Rotate a pose by sign × 90° about x when up_axis is "y": (x, y, z) -> (x, -sz, sy).
 
     Written out on the components rather than as matrix products: it runs on every rigid body
@@ -188,17 +215,25 @@ def _quarter_turn_about_x(
     """
     if up_axis not in ("y", "z"):
         raise ValueError(f"up_axis must be 'y' or 'z', not {up_axis!r}")
-    x, y, z = _floats(position)
-    w, qx, qy, qz = _floats(quaternion)
+    x, y, z = position
+    w, qx, qy, qz = quaternion
     if up_axis == "z":
-        return np.array((x, y, z)), np.array((w, qx, qy, qz))
-    return np.array((x, -sign * z, sign * y)), np.array((w, qx, -sign * qz, sign * qy))
+        return (x, y, z), (w, qx, qy, qz)
+    return (x, -sign * z, sign * y), (w, qx, -sign * qz, sign * qy)
 
 
 def motive_to_world(
     position: ArrayLike, quaternion: ArrayLike, up_axis: str
 ) -> tuple[Array, Array]:
     """Map a Motive pose into the Z-up world frame; "y" rotates +90° about x, "z" passes through."""
+    p, q = motive_to_world_f(_floats(position), _floats(quaternion), up_axis)
+    return np.array(p), np.array(q)
+
+
+def motive_to_world_f(
+    position: Sequence[float], quaternion: Sequence[float], up_axis: str
+) -> tuple[Vec3f, Quat]:
+    """motive_to_world on Python floats, for the decoder's tuples (1.5 -> 0.2 µs a pose)."""
     return _quarter_turn_about_x(position, quaternion, up_axis, 1.0)
 
 
@@ -206,7 +241,8 @@ def world_to_motive(
     position: ArrayLike, quaternion: ArrayLike, up_axis: str
 ) -> tuple[Array, Array]:
     """Map a world (Z-up) pose into Motive's streamed frame: the inverse of motive_to_world."""
-    return _quarter_turn_about_x(position, quaternion, up_axis, -1.0)
+    p, q = _quarter_turn_about_x(_floats(position), _floats(quaternion), up_axis, -1.0)
+    return np.array(p), np.array(q)
 
 
 def enu_ned(v: ArrayLike) -> Array:

@@ -44,6 +44,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Final, Literal
 
+import numpy as np
+
 from protocol.mavlink import ClockMap
 from protocol.natnet import (
     Connect,
@@ -61,7 +63,7 @@ from protocol.natnet import (
     encode,
 )
 from teleopd.config import MocapConfig
-from teleopd.geometry import motive_to_world
+from teleopd.geometry import motive_to_world_f
 from teleopd.safety import PoseSample
 
 Body = Literal["robot", "hand", "shoulder"]
@@ -346,8 +348,9 @@ class MocapClient:
         for rb in frame.rigid_bodies:
             body = by_id.get(rb.id)
             if body is not None:
-                p, q = motive_to_world(rb.position, rb.orientation, up_axis)
-                bodies[body] = PoseSample(p, q, rb.tracking_valid, t)
+                p, q = motive_to_world_f(rb.position, rb.orientation, up_axis)
+                position, attitude = np.array(p, dtype=float), np.array(q, dtype=float)
+                bodies[body] = PoseSample(position, attitude, rb.tracking_valid, t)
         events.append(MocapFrame(number, t, latency, bodies))
         return events
 

@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from teleopd.config import FINGERS, SafetyConfig
-from teleopd.geometry import IDENTITY_Q, all_finite, is_unit_quat, quat_normalize
+from teleopd.geometry import IDENTITY_Q, is_unit_quat_f, quat_normalize, quat_normalize_f
 
 Array = NDArray[np.float64]
 Pose = tuple[Array, Array]
@@ -77,11 +77,12 @@ def pose_problem(sample: PoseSample, now: float) -> str | None:
     q = np.asarray(sample.q, dtype=float)
     if p.shape != (3,) or q.shape != (4,):
         return "bad_shape"
-    if not all_finite(p):
+    attitude = q.tolist()  # checked as floats: 1.5 -> 0.9 µs a sample
+    if not all(map(math.isfinite, p.tolist())):
         return "non_finite_position"
-    if not all_finite(q):
+    if not all(map(math.isfinite, attitude)):
         return "non_finite_quaternion"
-    if not is_unit_quat(q):
+    if not is_unit_quat_f(attitude):
         return "non_unit_quaternion"
     return None
 
@@ -103,22 +104,37 @@ class BodyTrack:
         self._timeout_s = timeout_s
         self._newest_t = -math.inf
         self._lost = False
-        self.last: PoseSample | None = None
+        self._last: PoseSample | None = None
+        self._taken: tuple[Array, list[float], float] | None = None  # newer than _last
 
     def update(self, sample: PoseSample) -> bool:
-        """Take a door-checked sample; one older than the newest is ignored (returns False)."""
+        """Take a door-checked sample; one older than the newest is ignored (returns False).
+
+        A good sample's values are copied here and made into ``last`` when that is next read:
+        frames come several times per tick (1.6 -> 0.4 µs a sample).
+        """
         if sample.t < self._newest_t:
             return False
         self._newest_t = sample.t
         self._lost = not sample.valid
         if sample.valid:
-            p = np.array(sample.p, dtype=float)
-            self.last = PoseSample(p, quat_normalize(sample.q), True, sample.t)
+            q = np.asarray(sample.q, dtype=float).tolist()
+            self._taken = (np.array(sample.p, dtype=float), q, sample.t)
         return True
+
+    @property
+    def last(self) -> PoseSample | None:
+        """The newest good pose, its attitude normalised (None before the first)."""
+        if self._taken is not None:
+            p, q, t = self._taken
+            self._last = PoseSample(p, np.array(quat_normalize_f(q)), True, t)
+            self._taken = None
+        return self._last
 
     def fresh(self, now: float) -> bool:
         """Tracked in the newest sample, and the last good pose is at most timeout_s old."""
-        age_ok = self.last is not None and now - self.last.t <= self._timeout_s + TIME_EPS_S
+        last = self.last
+        age_ok = last is not None and now - last.t <= self._timeout_s + TIME_EPS_S
         return age_ok and not self._lost
 
 
