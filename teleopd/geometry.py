@@ -182,19 +182,22 @@ def quat_log_f(q: Sequence[float]) -> Vec3f:
 
 def quat_to_euler(q: ArrayLike) -> Array:
     """Roll, pitch, yaw in radians (intrinsic Z-Y-X), for display and alignment checks."""
-    w, x, y, z = quat_normalize_f(_floats(q))  # floats, not numpy scalars: 2.5 -> 1.0 µs
+    return np.array(quat_to_euler_f(_floats(q)))
+
+
+def quat_to_euler_f(q: Sequence[float]) -> Vec3f:
+    """quat_to_euler on Python floats (the core's alignment check, every mode tick)."""
+    w, x, y, z = quat_normalize_f(q)  # floats, not numpy scalars: 2.5 -> 1.0 µs
     sin_pitch = 2.0 * (w * y - z * x)
     if abs(sin_pitch) > 1.0 - 1e-9:  # gimbal lock (the robot at the valve): report it as yaw
-        return np.array(
-            [
-                0.0,
-                math.copysign(math.pi / 2, sin_pitch),
-                -2.0 * math.copysign(1.0, sin_pitch) * math.atan2(x, w),
-            ]
+        return (
+            0.0,
+            math.copysign(math.pi / 2, sin_pitch),
+            -2.0 * math.copysign(1.0, sin_pitch) * math.atan2(x, w),
         )
     roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return np.array([roll, math.asin(sin_pitch), yaw])
+    return (roll, math.asin(sin_pitch), yaw)
 
 
 def euler_to_quat(roll: float, pitch: float, yaw: float) -> Array:

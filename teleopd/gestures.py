@@ -106,6 +106,7 @@ class GestureTracker:
         self._announced = False
         self._seconds_told = 0
         self._complete = False
+        self._nothing: HoldStatus | None = None  # the last "nothing held" status, reused
 
     def observe(self, now: float, flexion: Sequence[float]) -> str | None:
         """Take one glove sample; a new gesture, or a gap over timeout_s, restarts the hold."""
@@ -131,7 +132,7 @@ class GestureTracker:
             self._start(None, now)
         gesture = self._gesture
         if gesture is None or self._last_t is None:
-            return HoldStatus(None, 0.0, self._hold_s, 0.0, False, self._hold_id, stale, ())
+            return self._nothing_held(stale)
         held = self._last_t - self._since
         events: list[GestureEvent] = []
         if not self._announced:
@@ -150,6 +151,15 @@ class GestureTracker:
         return HoldStatus(
             gesture, held, remaining, progress, self._complete, self._hold_id, stale, tuple(events)
         )
+
+    def _nothing_held(self, stale: bool) -> HoldStatus:
+        """The status while no gesture is held: the same (frozen) one until the hold id or the
+        staleness changes, as they do not on most ticks (0.9 -> 0.1 µs)."""
+        last = self._nothing
+        if last is None or last.hold_id != self._hold_id or last.stale != stale:
+            last = HoldStatus(None, 0.0, self._hold_s, 0.0, False, self._hold_id, stale, ())
+            self._nothing = last
+        return last
 
     def _start(self, gesture: str | None, now: float) -> None:
         """Begin a new hold of gesture (None: nothing held) at time now."""

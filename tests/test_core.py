@@ -40,6 +40,7 @@ from teleopd.core import (
     ROBOT_STALE,
     SHOULDER_STALE,
     TRACKING_DIVERGED,
+    Alignment,
     Core,
     EngageRefused,
     FaultCleared,
@@ -48,7 +49,14 @@ from teleopd.core import (
     PoseSample,
     TickResult,
 )
-from teleopd.geometry import euler_to_quat, quat_error_angle, quat_from_axis_angle, quat_mul
+from teleopd.geometry import (
+    euler_to_quat,
+    quat_conj,
+    quat_error_angle,
+    quat_from_axis_angle,
+    quat_mul,
+    quat_to_euler,
+)
 
 CONFIG = Config()
 DT = 0.02
@@ -244,6 +252,33 @@ def test_alignment_limits(roll: float, pitch: float, yaw_deg: float, engaged: bo
     relative = euler_to_quat(*np.radians([roll, pitch, yaw_deg]))
     rig = Rig(gesture="operation", robot_q=robot_q, hand_q=quat_mul(robot_q, relative))
     assert (rig.run_until(3.0).mode == "operation") is engaged
+
+
+angle = st.floats(-180.0, 180.0)
+
+
+@settings(max_examples=300, deadline=None)
+@example(robot=(0.0, 0.0, 90.0), relative=(0.0, 90.0, 30.0))  # gimbal lock
+@example(robot=(0.0, 0.0, 90.0), relative=(10.0, 0.0, 0.0))  # on the roll limit
+@given(
+    robot=st.tuples(angle, st.floats(-89.0, 89.0), angle),
+    relative=st.tuples(st.floats(-15.0, 15.0), st.floats(-15.0, 15.0), st.floats(-50.0, 50.0)),
+)
+def test_alignment_on_floats_decides_as_the_array_formula(robot: tuple, relative: tuple) -> None:
+    """Alignment works on floats; its verdict and description are those of the array formula
+    |euler(q_B* ∘ q_H)| < limits, also around the limits and at gimbal lock."""
+    engage = CONFIG.modes.engage
+    robot_q = euler_to_quat(*np.radians(robot))
+    hand_q = quat_mul(robot_q, euler_to_quat(*np.radians(relative)))
+    error = np.abs(quat_to_euler(quat_mul(quat_conj(robot_q), hand_q)))
+    limits = np.radians([engage.max_roll_deg, engage.max_pitch_deg, engage.max_yaw_deg])
+    alignment = Alignment(engage)
+    for t in (0.0, engage.aligned_for_s):
+        alignment.update(t, hand_q, robot_q)
+    assert alignment.ready(engage.aligned_for_s) is bool(np.all(error < limits))
+    roll, pitch, yaw_deg = np.degrees(error)
+    described = alignment.describe(engage.aligned_for_s)
+    assert described.startswith(f"roll {roll:.1f}, pitch {pitch:.1f}, yaw {yaw_deg:.1f} deg;")
 
 
 def test_only_operation_engages() -> None:

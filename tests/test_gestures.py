@@ -171,3 +171,21 @@ def test_no_gesture_no_request() -> None:
     statuses = run(GestureTracker(GLOVE), [(0.0, 5.0, "UUUUU")])
     assert held_times(statuses) == []
     assert all(s.gesture is None and s.remaining_s == 3.0 for s in statuses)
+
+
+def test_nothing_held_status_follows_the_hold_id_and_staleness() -> None:
+    """With nothing held, poll's (reused) status always carries the current hold id and
+    staleness: before any sample, after one, after a reset, and once the glove is silent."""
+    tracker = GestureTracker(GLOVE)
+
+    def nothing(hold_id: int, stale: bool) -> HoldStatus:
+        return HoldStatus(None, 0.0, GLOVE.hold_s, 0.0, False, hold_id, stale, ())
+
+    assert tracker.poll(0.0) == nothing(0, True)
+    tracker.observe(0.0, flex("UUUUU"))  # the first sample starts a hold (of nothing)
+    assert tracker.poll(0.0) == tracker.poll(0.02) == nothing(1, False)
+    tracker.reset(0.04)
+    assert tracker.poll(0.04) == nothing(2, False)
+    assert tracker.poll(0.6) == nothing(2, True)
+    tracker.observe(0.6, flex("UUUUU"))  # after the gap: a new hold
+    assert tracker.poll(0.6) == nothing(3, False)

@@ -14,8 +14,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from teleopd.config import CartesianConfig, OperationConfig, SphericalConfig
-from teleopd.geometry import quat_from_axis_angle
-from teleopd.modes import Cartesian, Inputs, Locking, Operation, Spherical
+from teleopd.geometry import quat_from_axis_angle, quat_normalize, rotate
+from teleopd.modes import Cartesian, Inputs, Locking, Operation, Spherical, length
 
 UNIT_Q = np.array([1.0, 0.0, 0.0, 0.0])
 PITCH_90 = quat_from_axis_angle((0.0, 1.0, 0.0), math.pi / 2)
@@ -299,3 +299,35 @@ def test_cartesian_stop_zone_holds_the_robot(robot: tuple, height: str, offsets:
         p, _ = mode.target(inputs(v(*robot), p_j + d), 0.02 * k)
         axes = 3 if height == "relative" else 2
         np.testing.assert_array_equal(p[:axes], v(*robot)[:axes])
+
+
+@given(v=st.tuples(*[st.floats(-1e6, 1e6)] * 3), planar=st.booleans())
+def test_length_is_numpys_norm_bit_for_bit(v: tuple, planar: bool) -> None:
+    """length gives np.linalg.norm's bits, also on the working plane's vectors (z = 0)."""
+    x = np.array(v) * (1.0, 1.0, 0.0 if planar else 1.0)
+    assert length(x) == float(np.linalg.norm(x))
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    robot=far,
+    hand0=far,
+    hand=far,
+    robot_q=st.tuples(small, small, small, small),
+    hand_q=st.tuples(small, small, small, small),
+)
+def test_operation_without_a_tool_is_the_formula_bit_for_bit(
+    robot: tuple, hand0: tuple, hand: tuple, robot_q: tuple, hand_q: tuple
+) -> None:
+    """Mapped to the CoG the tool offset is zero and its rotation is skipped: the target is
+    still p_B(t0) + R(q_B) 0 + k ∘ (p_H - p_H(t0)) - R(q_H) 0, to the bit (signed zeros too)."""
+    qb = quat_normalize(np.array(robot_q) + v(2.0, 0.0, 0.0, 0.0))
+    qh = quat_normalize(np.array(hand_q) + v(2.0, 0.0, 0.0, 0.0))
+    k = v(1.5, 1.0, 0.7)
+    mode = Operation(OperationConfig(scale=tuple(k)), TOOL)
+    mode.enter(inputs(v(*robot), v(*hand0), robot_q=qb), 0.0)
+    p, q = mode.target(inputs(v(0.0, 0.0, 0.0), v(*hand), hand_q=qh), 0.02)
+    zero = np.zeros(3)
+    expected = v(*robot) + rotate(qb, zero) + k * (v(*hand) - v(*hand0)) - rotate(qh, zero)
+    assert p.tobytes() == expected.tobytes()
+    assert q.tobytes() == qh.tobytes()
