@@ -1067,7 +1067,10 @@ def check_reseed(world: World, result: TickResult) -> None:
     """A re-seed: the target is where the robot is, moved into the box and out of the keep-out."""
     p, q = result.target_p, result.target_q
     assert p is not None and q is not None and world.sent_robot_p is not None
-    assert quat_error_angle(q, world.robot_q) < 1e-9
+    # Compared as quaternions (either sign): acos in quat_error_angle cannot resolve less than
+    # 3e-8 rad, which a one-ulp difference from the core's normalisation already reaches.
+    robot_q = world.robot_q / np.linalg.norm(world.robot_q)
+    assert min(np.abs(q - robot_q).max(), np.abs(q + robot_q).max()) < 1e-12
     clamped = np.clip(world.sent_robot_p, LO, HI)
     hand = world.last_hand
     if hand is None or np.linalg.norm(clamped[:2] - hand[:2]) >= 1.5:
