@@ -25,8 +25,9 @@ import json
 import math
 import sys
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any, cast
 
@@ -147,26 +148,35 @@ def replay(session: Session, config: Config) -> list[Record]:
     """Feed the recorded inputs through a fresh Pilot at the recorded times; what it recorded."""
     out: list[Record] = []
     pilot = Pilot(config, mpc_time_budget=False, journal=RecordJournal(out.append))
+    for _, call in pilot_calls(session, pilot):
+        call()
+    return out
+
+
+def pilot_calls(session: Session, pilot: Pilot) -> Iterator[tuple[str, Callable[[], object]]]:
+    """Each recorded input and decision as the pilot call that repeats it, in recorded order:
+    (the record's kind, the call with its arguments already decoded from the record)."""
     for record in session.records:
         kind = record["kind"]
+        overrun = record.get("fault") == MPC_OVERRUN
         if kind == "mocap":
-            pilot.on_mocap(record["now"], _bodies(record["bodies"]))
+            yield kind, partial(pilot.on_mocap, record["now"], _bodies(record["bodies"]))
         elif kind == "glove":
-            pilot.on_glove(record["now"], tuple(record["flexion"]))
+            yield kind, partial(pilot.on_glove, record["now"], tuple(record["flexion"]))
         elif kind == "imu":
             q = None if record["q"] is None else np.array(record["q"], dtype=float)
-            pilot.on_imu(ImuSample(record["t"], q, np.array(record["omega"], dtype=float)))
+            sample = ImuSample(record["t"], q, np.array(record["omega"], dtype=float))
+            yield kind, partial(pilot.on_imu, sample)
         elif kind == "link_faults":
-            pilot.set_link_faults(record["now"], record["faults"])
+            yield kind, partial(pilot.set_link_faults, record["now"], record["faults"])
         elif kind == "tick":
-            pilot.mode_tick(record["now"])
+            yield kind, partial(pilot.mode_tick, record["now"])
         elif kind == "control":
-            pilot.control_tick(record["now"], record.get("fault") == MPC_OVERRUN)
+            yield kind, partial(pilot.control_tick, record["now"], overrun)
         elif kind == "hold":
-            pilot.hold_setpoint(record["now"], record.get("fault") == MPC_OVERRUN)
+            yield kind, partial(pilot.hold_setpoint, record["now"], overrun)
         elif kind == "prepare":
-            pilot.prepare_control(record["now"], record["at"])
-    return out
+            yield kind, partial(pilot.prepare_control, record["now"], record["at"])
 
 
 # -- the comparison ----------------------------------------------------------------------------
