@@ -36,6 +36,7 @@ import numpy as np
 from protocol.mavlink import ImuSample
 from teleopd.config import Config, ConfigError, load_config, parse_config
 from teleopd.control.airframe import Array
+from teleopd.control.qp import TIME_LIMIT_STATUS
 from teleopd.core import Body, PoseSample
 from teleopd.geometry import quat_error_angle
 from teleopd.pilot import Pilot
@@ -60,8 +61,8 @@ sequence, the targets (max and RMS), the commands (max), and for Spherical the r
 target from the origin over time, so the effect of e.g. modes.spherical.delta_r_m shows. With
 the recorded config the replay is bit for bit."""
 MPC_OVERRUN = "mpc_overrun"
-OSQP_TIME_LIMIT = "run time limit reached"
-"""OSQP's status text for a solve its own time limit stopped (OSQP_TIME_LIMIT_REACHED)."""
+OSQP_TIME_LIMIT = TIME_LIMIT_STATUS
+"""The status recorded for a solve OSQP's own time limit stopped (teleopd.control.qp)."""
 MOVING_M_S = 0.1
 """Spherical's radius counts as growing or shrinking while it changes faster than this (a fifth
 of the paper's 0.5 m/s; mocap noise on the shoulder makes well under it)."""

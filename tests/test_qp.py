@@ -124,3 +124,19 @@ def test_refused_data_raises() -> None:
         solver.update_a(a.data[:-1])  # one value short
     with pytest.raises(ValueError):
         solver.update(np.ones(3), lower, upper)
+
+
+def test_a_solve_its_time_limit_stopped_is_reported_so_even_where_osqp_says_solved() -> None:
+    # min x'x over the box [-1, 1]^2 from the solution itself: a limit no solve can keep stops
+    # the first iteration, and OSQP, re-checking that iterate after its loop, says "solved".
+    args = (sp.csc_matrix(np.eye(2)), np.zeros(2), sp.csc_matrix(np.eye(2)), -np.ones(2))
+    settings: dict[str, Any] = {"verbose": False, "time_limit": 1e-9}
+    wrapper = osqp.OSQP()
+    wrapper.setup(*args, np.ones(2), **settings)
+    cut = wrapper.solve(raise_error=False)
+    assert cut.info.status == "solved"  # OSQP's own report of the cut solve
+    result = QpSolver(*args, np.ones(2), **settings).solve()
+    assert result.status == "run time limit reached"
+    assert result.status_val == osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED
+    relaxed = QpSolver(*args, np.ones(2), verbose=False).solve()  # no limit: OSQP's status
+    assert relaxed.status == "solved"

@@ -14,7 +14,10 @@ a wrapper that set it up is less fragile than building ``OSQPSolver`` the way ``
 does (which would copy the wrapper's private data preparation); pyproject pins osqp to major
 version 1, where that attribute exists. Unlike the wrapper, a non-zero exit flag of an update
 or a solve raises ``osqp.OSQPException``: the wrapper drops them, so a refused update would
-solve the previous problem and could report it solved.
+solve the previous problem and could report it solved. And a solve that OSQP's own time limit
+stopped is reported as such: OSQP re-checks the unfinished iterate after the loop and then says
+"solved" (or "solved inaccurate") if it happens to meet the tolerances, which would hide that
+the solve was cut short, so that no replay (whose solves are never cut) could rebuild it.
 """
 
 from __future__ import annotations
@@ -27,11 +30,15 @@ import scipy.sparse as sp
 
 from teleopd.control.airframe import Array
 
+TIME_LIMIT_VAL = int(osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED)
+TIME_LIMIT_STATUS = "run time limit reached"
+"""OSQP's status text for OSQP_TIME_LIMIT_REACHED."""
+
 
 class QpResult(NamedTuple):
     """What a tick reads of one solve."""
 
-    status: str  # OSQP's status text
+    status: str  # OSQP's status text ("run time limit reached" for any solve its limit stopped)
     status_val: int  # compares with osqp.SolverStatus
     iterations: int
     x: Array  # (n,) primal solution, an array of its own: later solves leave it alone
@@ -54,6 +61,7 @@ class QpSolver:
         wrapper.setup(p, q, a, lower, upper, **settings)
         self._solver = wrapper._solver  # the extension solver: see the module docstring
         self._infinity = float(wrapper.constant("OSQP_INFTY"))
+        self._time_limit = float(settings.get("time_limit", 0.0))  # s; 0: none
         # The binding reads a vector's memory as contiguous doubles of the problem's size,
         # checking neither strides nor length, so every vector goes through a buffer of its own.
         self._q = np.empty(len(q))
@@ -78,8 +86,11 @@ class QpSolver:
         solver = self._solver
         _checked(solver.solve())
         info = solver.info
+        status, status_val = info.status, info.status_val
+        if self._time_limit and info.run_time >= self._time_limit:
+            status, status_val = TIME_LIMIT_STATUS, TIME_LIMIT_VAL  # whatever OSQP says after
         # solution.x copies OSQP's buffer on every read (tests/test_qp.py checks it).
-        return QpResult(info.status, info.status_val, info.iter, solver.solution.x)
+        return QpResult(status, status_val, info.iter, solver.solution.x)
 
 
 def _checked(exit_flag: int) -> None:
