@@ -26,7 +26,7 @@ import numpy as np
 
 from teleopd.config import RobotConfig
 from teleopd.control.airframe import Airframe, Array
-from teleopd.geometry import quat_to_matrix
+from teleopd.geometry import quat_mul_f, quat_to_matrix
 
 STATE_DIM = 17
 INPUT_DIM = 8
@@ -139,18 +139,11 @@ def _rotate_jacobian(q: Array, f: Array) -> Array:
 
 def attitude_error(q_bar: Array, q: Array) -> Array:
     """The attitude chart dtheta = 2 vec(q̄* ∘ q) (3,), body frame of q̄, on the w >= 0 side."""
-    # vec(q̄* ∘ q) = L(q̄)' q and its w part is q̄ . q, L as in quat_left_vec; written out in
-    # Python floats (4.2 → 1.0 µs), so the sums round apart from numpy's BLAS (~1e-16).
+    # On Python floats, through geometry's quat_mul_f: 4.2 → 1.1 µs.
     bw, bx, by, bz = q_bar.tolist()
-    w, x, y, z = q.tolist()
-    two = math.copysign(2.0, bw * w + bx * x + by * y + bz * z)
-    return np.array(
-        [
-            two * (bw * x - bx * w + bz * y - by * z),
-            two * (bw * y - by * w + bx * z - bz * x),
-            two * (bw * z - bz * w + by * x - bx * y),
-        ]
-    )
+    w, x, y, z = quat_mul_f((bw, -bx, -by, -bz), q.tolist())
+    two = math.copysign(2.0, w)
+    return np.array([two * x, two * y, two * z])
 
 
 class RobotModel:

@@ -75,8 +75,8 @@ from teleopd.control.model import (
     attitude_error,
     discretize,
 )
-from teleopd.control.qp import QpSolver
-from teleopd.geometry import all_finite
+from teleopd.control.qp import TIME_LIMIT_VAL, QpSolver
+from teleopd.geometry import all_finite, quat_mul_f
 
 Index = NDArray[np.intp]
 NE = ERROR_DIM + 4  # the QP's error state: the model's, then the four rotor thrusts
@@ -86,7 +86,6 @@ NS = 2  # slacks per step: speed, body rate
 _VW = np.r_[V, W]  # v and omega in the full state
 _EVW = np.r_[EV, EW]  # v and omega in the error state
 _ACCEPTED = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
-_TIME_LIMIT = osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED
 PREPARED_WITHIN_S = 0.0025
 """A tick this close to the time a QP was prepared for uses it (the horizon then starts up to
 2.5 ms off, 2.5 mm of a 1 m/s target); farther, the tick builds its own."""
@@ -720,15 +719,10 @@ class Mpc:
         wx, wy, wz = state[W]
         a0, a1, a2, a3 = state[S]
         s0, s1, s2, s3 = servo.tolist()
-        tw, tx, ty, tz = target_q.tolist()
         ox, oy, oz = self.motion.rate.tolist()
         mx, my, mz = self.motion.velocity.tolist()
         gx, gy, gz = carrot(target_p - x_bar[P], self.cfg.max_position_error_m).tolist()
-        # e = q̄* ∘ q_target, as quat_mul(quat_conj(q̄), q_target) computes it.
-        ew = qw * tw + qx * tx + qy * ty + qz * tz
-        ex = qw * tx - qx * tw - qy * tz + qz * ty
-        ey = qw * ty + qx * tz - qy * tw - qz * tx
-        ez = qw * tz - qx * ty + qy * tx - qz * tw
+        ew, ex, ey, ez = quat_mul_f((qw, -qx, -qy, -qz), target_q.tolist())  # e = q̄* ∘ q_target
         if math.copysign(1.0, ew) < 0.0:
             ew, ex, ey, ez = -ew, -ex, -ey, -ez
         rx, ry, rz = _rotated(ew, ex, ey, ez, ox, oy, oz)
@@ -801,7 +795,7 @@ class Mpc:
         """This tick's fault: the solve overran the time budget or did not converge, or None."""
         if (
             overrun
-            or status_val == _TIME_LIMIT
+            or status_val == TIME_LIMIT_VAL
             or (time.perf_counter() - start) * 1e3 > self.cfg.time_budget_ms
         ):
             return "mpc_overrun"
