@@ -262,19 +262,19 @@ class Daemon:
             if isinstance(event, MocapFrame):
                 self.pilot.on_mocap(now, event.bodies)
                 if "robot" in event.bodies:
-                    self._on_robot_frame(now, event.frame_number)
+                    self._on_robot_frame(now, event.frame_number, event.stamp_s)
             else:
                 log.info("mocap: %s", event)
                 self._record_event(now, "mocap", str(event))
 
-    def _on_robot_frame(self, now: float, number: int) -> None:
-        """A robot pose (Motive's frame number) arrived at now: the schedule may run the tick
-        that waits for it."""
+    def _on_robot_frame(self, now: float, number: int, stamp_s: float | None) -> None:
+        """A robot pose (Motive's frame number and timestamp) arrived at now: the schedule may
+        run the tick that waits for it."""
         self._mocap_arrival = now
         schedule = self.schedule
         if schedule is None:
             return  # not started: no ticks yet
-        tick = schedule.on_frame(now, number)
+        tick = schedule.on_frame(now, number, stamp_s)
         if schedule.relocked:
             self._log_lock(schedule)
         if tick is not None:

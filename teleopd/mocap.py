@@ -162,6 +162,7 @@ class MocapFrame:
     t: float  # sample time: receive time minus latency_s when the stamps give it
     latency_s: float | None
     bodies: Mapping[Body, PoseSample]  # each PoseSample's t is this frame's t
+    stamp_s: float | None = None  # Motive's timestamp of the frame, s on its own clock
 
 
 MocapEvent = ServerConnected | VersionChanged | BodiesResolved | SequenceReset | MocapFrame
@@ -364,7 +365,7 @@ class MocapClient:
                 p, q = motive_to_world_f(rb.position, rb.orientation, up_axis)
                 position, attitude = np.array(p, dtype=float), np.array(q, dtype=float)
                 bodies[body] = PoseSample(position, attitude, rb.tracking_valid, t)
-        events.append(MocapFrame(number, t, latency, bodies))
+        events.append(MocapFrame(number, t, latency, bodies, frame.timestamp))
         return events
 
     def _sample_time(self, frame: FrameOfData, now: float) -> tuple[float, float | None]:

@@ -11,6 +11,11 @@ newest frame it has. At each tick this module measures how long before the deadl
 frame came and returns a small shift of the deadlines (at most ``max_step_s`` per tick, so the
 tick interval changes by at most that) that brings that lead to ``timeout_s``.
 
+The frame rate comes from Motive's own frame stamps when the frames carry them: the camera's
+period, untouched by when the frames were read, so the lock starts after a few frames. The
+arrivals measure it too, more slowly, and overrule stamps that disagree with them (a server
+whose stamps are not seconds); frames without stamps use the arrivals alone.
+
 Below the minimum rate (or before a rate is measured) there is no lock: the tick runs on its
 own deadlines at ``min_rate_hz``. ``teleopd.schedule`` uses this to say when each tick runs.
 Sans-I/O: times are arguments.
@@ -36,6 +41,12 @@ the numbers keep a dropped frame from counting as a longer period."""
 RATE_TOLERANCE = 0.02
 """A measured frame rate this fraction under a multiple of the minimum control rate still
 counts as that multiple (Motive's 200 Hz measured as 198 Hz locks every second frame)."""
+STAMPED_FIRST_ESTIMATE = 8
+"""With frame stamps, the first rate estimate once this many robot frames have come: the median
+of their seven periods outvotes a glitch in up to three."""
+STAMP_AGREEMENT = 0.1
+"""Stamps whose rate is off the arrivals' by more than this fraction are not trusted (beyond
+any drift of Motive's clock or read-out under load: a unit or clock error)."""
 LOOP_GAIN = 0.25
 """Fraction of the measured phase error corrected per tick (averages arrival noise over ~4)."""
 
@@ -50,6 +61,7 @@ class PhaseLock:
         self.max_step_s = max_step_s
         self._arrivals = np.zeros(FRAMES_KEPT)
         self._numbers = np.zeros(FRAMES_KEPT, dtype=np.int64)
+        self._stamps = np.zeros(FRAMES_KEPT)  # NaN for a frame without one
         self._count = 0  # frames in the ring since it was last emptied
         self._last_number = 0
         self._last_arrival: float | None = None
@@ -71,10 +83,11 @@ class PhaseLock:
         frame = self.frame_period_s
         return 1.0 / self.min_rate_hz if frame is None else self.frames_per_tick * frame
 
-    def on_frame(self, arrival: float, number: int) -> bool:
-        """A robot frame (Motive's frame number) arrived at arrival (the link's receive time);
-        True if it gave the first rate estimate, changed the lock, or moved the rate by more
-        than RATE_TOLERANCE since the last True: worth a log line."""
+    def on_frame(self, arrival: float, number: int, stamp_s: float | None = None) -> bool:
+        """A robot frame (Motive's frame number, and its timestamp in Motive's seconds if it
+        has one) arrived at arrival (the link's receive time); True if it gave the first rate
+        estimate, changed the lock, or moved the rate by more than RATE_TOLERANCE since the
+        last True: worth a log line."""
         changed = False
         last = self._last_arrival
         gap = number - self._last_number
@@ -83,8 +96,11 @@ class PhaseLock:
         slot = self._count % FRAMES_KEPT
         self._arrivals[slot] = arrival
         self._numbers[slot] = number
+        self._stamps[slot] = math.nan if stamp_s is None else stamp_s
         self._count += 1
-        if self._count > 2 * ESTIMATE_EVERY and (self._count - 1) % ESTIMATE_EVERY == 0:
+        count = self._count
+        due = count > 2 * ESTIMATE_EVERY and (count - 1) % ESTIMATE_EVERY == 0
+        if due or (count == STAMPED_FIRST_ESTIMATE and stamp_s is not None):
             changed = self._update_period(slot)
         self._last_arrival = arrival
         self._last_number = number
@@ -96,11 +112,13 @@ class PhaseLock:
         before = self.frames_per_tick
         kept = min(self._count, FRAMES_KEPT)
         order = (newest + 1 - kept + np.arange(kept)) % FRAMES_KEPT  # oldest first
-        arrivals, numbers = self._arrivals[order], self._numbers[order]
-        apart = ESTIMATE_EVERY
-        spans = arrivals[apart:] - arrivals[:-apart]
-        interval = float(np.median(spans / (numbers[apart:] - numbers[:-apart])))
-        if interval <= 0.0:
+        numbers = self._numbers[order]
+        interval = _stamped_interval(self._stamps[order], numbers)
+        if kept > 2 * ESTIMATE_EVERY:
+            arrived = _arrival_interval(self._arrivals[order], numbers)
+            if interval is None or not _agree(interval, arrived):
+                interval = arrived
+        if interval is None or interval <= 0.0:
             return False  # all read at one instant: no rate to tell
         rate = self.mocap_rate_hz = 1.0 / interval
         self.frames_per_tick = math.floor(rate * (1.0 + RATE_TOLERANCE) / self.min_rate_hz)
@@ -138,3 +156,26 @@ class PhaseLock:
         step = -max(-self.max_step_s, min(self.max_step_s, LOOP_GAIN * error))
         self.shifted_s += step
         return step
+
+
+def _stamped_interval(stamps: np.ndarray, numbers: np.ndarray) -> float | None:
+    """The frame period by Motive's stamps: the median over consecutive frames of the stamps'
+    difference over the numbers'; None if a frame has no stamp or they do not increase."""
+    periods = np.diff(stamps) / np.diff(numbers)
+    if not np.all(np.isfinite(periods)):
+        return None
+    interval = float(np.median(periods))
+    return interval if interval > 0.0 else None
+
+
+def _arrival_interval(arrivals: np.ndarray, numbers: np.ndarray) -> float:
+    """The frame period by the arrivals: the median, over every pair ESTIMATE_EVERY frames
+    apart, of their arrivals' difference over their numbers' (FRAMES_KEPT says why)."""
+    apart = ESTIMATE_EVERY
+    spans = arrivals[apart:] - arrivals[:-apart]
+    return float(np.median(spans / (numbers[apart:] - numbers[:-apart])))
+
+
+def _agree(stamped: float, arrived: float) -> bool:
+    """The stamps' period is within STAMP_AGREEMENT of the arrivals'."""
+    return abs(stamped - arrived) <= STAMP_AGREEMENT * abs(arrived)

@@ -77,13 +77,15 @@ class ControlSchedule:
         """The time the daemon's timer must fire at (the next control deadline)."""
         return self._deadline
 
-    def on_frame(self, arrival: float, number: int) -> ControlTick | None:
-        """A robot frame (Motive's frame number) arrived at arrival; the tick to run now if it
-        is the one a tick waits for."""
+    def on_frame(
+        self, arrival: float, number: int, stamp_s: float | None = None
+    ) -> ControlTick | None:
+        """A robot frame (Motive's frame number and timestamp) arrived at arrival; the tick to
+        run now if it is the one a tick waits for."""
         lock = self.lock
         if lock is None:
             return None
-        self.relocked = lock.on_frame(arrival, number)
+        self.relocked = lock.on_frame(arrival, number, stamp_s)
         if not lock.fires(arrival, self._deadline):
             return None
         return self._tick(self._deadline, 0)

@@ -11,7 +11,8 @@ from teleopd.config import GloveConfig, MocapConfig
 from teleopd.geometry import world_to_motive
 from teleopd.gestures import GestureClassifier, flexion_showing
 from teleopd.mocap import MocapClient, MocapFrame
-from teleopd.sim.motive import FakeMotiveServer
+from teleopd.sim.motive import FakeMotive, FakeMotiveServer, Pose
+from teleopd.sim.virtual import VirtualClock
 
 CLIENT = ("127.0.0.1", 40000)
 C45 = math.cos(math.pi / 4)
@@ -164,3 +165,41 @@ def test_gesture_flexion_sums_back_to_the_gesture(gesture: str, values: tuple[fl
 def test_gesture_flexion_refuses_unknown_names() -> None:
     with pytest.raises(ValueError, match="unknown gesture 'wave'"):
         flexion_showing("wave", GloveConfig())
+
+
+class _Sent:
+    """An endpoint stand-in keeping what was sent."""
+
+    def __init__(self) -> None:
+        self.datagrams: list[bytes] = []
+
+    def send(self, data: bytes, address: object = None) -> None:
+        self.datagrams.append(data)
+
+
+def test_a_late_stream_keeps_exposures_on_the_camera_grid_and_numbers_the_lost_frames() -> None:
+    """Cameras expose on their hardware sync whenever the host sends: a frame sent 3 ms late is
+    still stamped on its deadline, and a frame the loop missed altogether is a number gone."""
+    clock = VirtualClock()
+    server = FakeMotiveServer(
+        clock_hz=10_000_000, latency_s=0.0055, uptime_s=0.0, now=0.0, multicast=True
+    )
+    sent = _Sent()
+    seen: list[float] = []
+
+    def poses(t: float) -> dict[str, Pose]:
+        seen.append(t)
+        return {}
+
+    motive = FakeMotive(server, sent, poses, 100.0, clock)  # type: ignore[arg-type]
+    motive._stream(0.013, 0.01, 0)  # the 10 ms frame, sent 3 ms late
+    motive._stream(0.0305, 0.03, 1)  # the 20 ms frame missed, the 30 ms one half a ms late
+    first, second = (decoded(d, (4, 1)) for d in sent.datagrams)
+    assert isinstance(first, nn.FrameOfData) and isinstance(second, nn.FrameOfData)
+    assert (first.frame_number, second.frame_number) == (1, 3)
+    assert first.stamp_camera_mid_exposure == 45_000  # 10 ms - 5.5 ms, in 10 MHz ticks
+    assert first.stamp_transmit == 130_000
+    assert second.stamp_camera_mid_exposure == 245_000
+    assert second.timestamp - first.timestamp == pytest.approx(0.02)
+    assert seen == pytest.approx([0.0045, 0.0245])
+    motive._ticker.close()

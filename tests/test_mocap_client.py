@@ -154,6 +154,7 @@ def test_real_serverinfo_30_then_real_frame_decodes_as_30_in_the_world_frame() -
     assert c.version == V30
     (got,) = frames_of(c.on_data_datagram(vector("mocapframe.bin"), 100.0))
     assert got.frame_number == 162734
+    assert got.stamp_s == pytest.approx(1356.1167)  # README: Motive's timestamp, s
     robot = got.bodies["robot"]
     # README: Motive Y-up (0.1744466, 1.4471314, -0.7343040) -> world Z-up (x, -z, y);
     # (qx, qy, qz, qw) = (-0.05459423, 0.5099482, 0.04370357, -0.8573577) -> (w, x, -z, y).

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from teleopd.phase_lock import ESTIMATE_EVERY, PhaseLock
+from teleopd.phase_lock import ESTIMATE_EVERY, STAMPED_FIRST_ESTIMATE, PhaseLock
 
 MIN_RATE_HZ = 100.0
 CONTROL_S = 1.0 / MIN_RATE_HZ
@@ -177,3 +177,42 @@ def test_frames_queued_while_the_daemon_started_do_not_skew_the_first_estimate()
             estimates.append((lock.mocap_rate_hz, lock.frames_per_tick))
     assert estimates and all(k == 2 for _, k in estimates)
     assert all(rate == pytest.approx(240.0, rel=0.02) for rate, _ in estimates)
+
+
+def test_motive_stamps_lock_after_a_few_frames_however_they_were_read() -> None:
+    """The first frames of a 120 Hz stream read at once, 50 ms late: the stamps still give the
+    camera's period by the eighth frame, where arrivals alone wait for 65."""
+    stamped = PhaseLock(MIN_RATE_HZ, TIMEOUT_S, STEP_S)
+    unstamped = PhaseLock(MIN_RATE_HZ, TIMEOUT_S, STEP_S)
+    for k in range(STAMPED_FIRST_ESTIMATE):
+        arrival = max(k / 120.0, 0.05 + 1e-6 * k)
+        stamped.on_frame(arrival, 500 + k, 12.0 + k / 120.0)
+        unstamped.on_frame(arrival, 500 + k)
+    assert stamped.mocap_rate_hz == pytest.approx(120.0) and stamped.frames_per_tick == 1
+    assert unstamped.mocap_rate_hz is None
+
+
+def test_a_lost_frame_leaves_the_stamped_period_whole() -> None:
+    lock = PhaseLock(MIN_RATE_HZ, TIMEOUT_S, STEP_S)
+    numbers = [1, 2, 3, 5, 6, 7, 8, 9]  # frame 4 lost
+    for number in numbers:
+        lock.on_frame(number / 360.0, number, number / 360.0)
+    assert lock.mocap_rate_hz == pytest.approx(360.0) and lock.frames_per_tick == 3
+
+
+@pytest.mark.parametrize("stamp_scale", [0.0, 1000.0])
+def test_stamps_that_are_not_seconds_give_way_to_the_arrivals(stamp_scale: float) -> None:
+    """Stamps that stand still give no period; stamps in milliseconds read 0.24 Hz and are
+    overruled once the arrivals have measured 240 Hz."""
+    lock = PhaseLock(MIN_RATE_HZ, TIMEOUT_S, STEP_S)
+    for k in range(2 * ESTIMATE_EVERY + 1):
+        lock.on_frame(k / 240.0, k, stamp_scale * k / 240.0)
+    assert lock.mocap_rate_hz == pytest.approx(240.0) and lock.frames_per_tick == 2
+
+
+def test_stamps_within_the_arrivals_agreement_are_what_the_rate_is_read_from() -> None:
+    """Arrivals read 2 % slow by a loaded loop: the stamps' exact 200 Hz is kept."""
+    lock = PhaseLock(MIN_RATE_HZ, TIMEOUT_S, STEP_S)
+    for k in range(2 * ESTIMATE_EVERY + 1):
+        lock.on_frame(k / 196.0, k, k / 200.0)
+    assert lock.mocap_rate_hz == pytest.approx(200.0)

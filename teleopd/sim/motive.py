@@ -12,7 +12,9 @@ What it does, as a Motive would:
 - Frames carry the bodies' poses, given in the world frame (Z-up) and streamed the way Motive's
   streaming pane would (Y-up by default: the inverse of geometry.motive_to_world), numbered from
   1, with stamps in ticks of the host's clock (QueryPerformanceCounter: it counts from the host's
-  boot, so a restart does not reset it): camera mid-exposure `latency_s` before transmit.
+  boot, so a restart does not reset it): camera mid-exposure on the cameras' frame grid, as
+  their hardware sync makes it, and transmit `latency_s` after it, or later when the host (here
+  the world's loop) is late.
 - `restart(now, version)` is Motive being restarted (perhaps set to another bitstream): frame
   numbers and the frame timestamp start again and every unicast client is forgotten; no
   SERVERINFO is sent. Clients learn the new version on their reconnect: a unicast client's
@@ -43,7 +45,7 @@ from protocol.natnet import (
     encode,
 )
 from teleopd.geometry import world_to_motive
-from teleopd.links.ticker import MONOTONIC, Timers, every
+from teleopd.links.ticker import MONOTONIC, Timers
 from teleopd.links.udp import SOCKETS, Address, Network, UdpEndpoint
 
 Pose = tuple[ArrayLike, ArrayLike, bool]
@@ -156,10 +158,12 @@ class FakeMotiveServer:
             del self._clients[address]
         return list(self._clients)
 
-    def frame(self, now: float, poses: Mapping[str, Pose]) -> bytes:
-        """The next FRAMEOFDATA, transmitted at now, of poses seen latency_s before."""
+    def frame(self, now: float, poses: Mapping[str, Pose], exposure: float | None = None) -> bytes:
+        """The next FRAMEOFDATA, transmitted at now, of poses seen at exposure (the cameras'
+        mid-exposure; default latency_s before now)."""
         self.frame_number += 1
-        exposure = now - self.latency_s
+        if exposure is None:
+            exposure = now - self.latency_s
         bodies = []
         for name, (position, quaternion, valid) in poses.items():
             p, q = world_to_motive(position, quaternion, self.up_axis)
@@ -191,7 +195,7 @@ class FakeMotive:
         self.endpoint = endpoint
         self._poses = poses
         self._timers = timers
-        self._ticker = every(1.0 / rate_hz, self._stream, timers)
+        self._ticker = timers.ticker(1.0 / rate_hz, self._stream, timers.now())
 
     @classmethod
     async def start(
@@ -247,10 +251,13 @@ class FakeMotive:
         """Restart Motive now, optionally streaming another NatNet version (see the module doc)."""
         self.server.restart(self._timers.now(), version)
 
-    def _stream(self, now: float) -> None:
-        """Send one frame to the group or to every live unicast client."""
+    def _stream(self, now: float, deadline: float, missed: int) -> None:
+        """Send one frame, exposed latency_s before its deadline, to the group or to every live
+        unicast client."""
         server = self.server
-        data = server.frame(now, self._poses(now - server.latency_s))
+        server.frame_number += missed  # frames the loop was too late for: lost, numbers go on
+        exposure = deadline - server.latency_s
+        data = server.frame(now, self._poses(exposure), exposure)
         if server.multicast:
             targets = [(server.multicast_group, server.data_port)]
         else:
