@@ -40,6 +40,7 @@ def test_targets_follow_the_segments() -> None:
     assert np.array_equal(target(start + 0.001)[0], target(start + 0.019)[0])
 
 
+@pytest.mark.flight  # flies the plant under the MPC, the NMPC reference and the PD
 def test_a_quick_run_gives_every_figure_finite_and_sane() -> None:
     figures = bench.run(quick=True)
     for key in ("p50_ms", "p99_ms", "max_ms", "steps", "nmpc_ratio", "disturbed_steady_error_m"):

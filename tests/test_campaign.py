@@ -151,7 +151,7 @@ def stub_flight(request: FlightRequest) -> dict[str, Any]:
     return _summary(request.seed, docking=dock)
 
 
-@pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.parametrize("workers", [1, pytest.param(2, marks=pytest.mark.flight)])
 def test_campaign_command_reports_json_and_draws_figures(
     workers: int,
     tmp_path: Path,
@@ -205,6 +205,7 @@ def dying_flight(request: FlightRequest) -> dict[str, Any]:
     return _summary(request.seed)
 
 
+@pytest.mark.flight  # two worker processes
 def test_a_worker_that_dies_is_a_run_that_did_not_fly() -> None:
     requests = [
         FlightRequest("x", DEFAULT_CONFIG, DEFAULT_WORLD, seed, Path("unused")) for seed in (1, 2)
@@ -214,6 +215,7 @@ def test_a_worker_that_dies_is_a_run_that_did_not_fly() -> None:
     assert "error" in runs[1] and runs[1]["error"].startswith("worker:")
 
 
+@pytest.mark.flight
 def test_a_real_time_run_flies_its_seeds_world_with_the_daemon(tmp_path: Path) -> None:
     """The real-time flight (the real daemon over loopback, on free ports): the seed's drawn
     world flies operation_follow and the summary says what was drawn. The ranges are those that

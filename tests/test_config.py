@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 from pydantic import BaseModel
 
+from teleopd.cli import main
 from teleopd.config import Config, ConfigError, default_config_text, load_config, parse_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -109,15 +110,30 @@ def test_missing_file_is_a_config_error(tmp_path: Path) -> None:
         load_config(tmp_path / "absent.toml")
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "teleopd.cli", *args], capture_output=True, text=True, timeout=60
-    )
+@dataclass(frozen=True)
+class _Ran:
+    """What `teleopd ARGS` returned and printed."""
+
+    returncode: int
+    stdout: str
+    stderr: str
 
 
-def test_check_config_prints_effective_values(tmp_path: Path) -> None:
+@pytest.fixture
+def cli(capsys: pytest.CaptureFixture[str]) -> Callable[..., _Ran]:
+    """`teleopd ARGS` in this process (the console script's main)."""
+
+    def run(*args: str) -> _Ran:
+        code = main(list(args))
+        captured = capsys.readouterr()
+        return _Ran(code, captured.out, captured.err)
+
+    return run
+
+
+def test_check_config_prints_effective_values(tmp_path: Path, cli: Callable[..., _Ran]) -> None:
     path = _write(tmp_path, "[modes.spherical]\ndelta_r_m = 0.02\n")
-    result = _cli("check-config", str(path))
+    result = cli("check-config", str(path))
     assert result.returncode == 0, result.stderr
     printed = tomllib.loads(result.stdout)
     assert printed["modes"]["spherical"]["delta_r_m"] == 0.02
@@ -133,15 +149,17 @@ def test_check_config_prints_effective_values(tmp_path: Path) -> None:
         ("[mocap]\ntransport = 'tcp'\n", "mocap.transport"),
     ],
 )
-def test_check_config_exits_nonzero_naming_the_key(tmp_path: Path, text: str, key: str) -> None:
-    result = _cli("check-config", str(_write(tmp_path, text)))
+def test_check_config_exits_nonzero_naming_the_key(
+    tmp_path: Path, text: str, key: str, cli: Callable[..., _Ran]
+) -> None:
+    result = cli("check-config", str(_write(tmp_path, text)))
     assert result.returncode != 0
     assert key in result.stderr
 
 
-def test_check_config_names_file_for_syntax_error(tmp_path: Path) -> None:
+def test_check_config_names_file_for_syntax_error(tmp_path: Path, cli: Callable[..., _Ran]) -> None:
     path = _write(tmp_path, "[mocap\n")
-    result = _cli("check-config", str(path))
+    result = cli("check-config", str(path))
     assert result.returncode != 0
     assert str(path) in result.stderr and "TOML syntax error" in result.stderr
 

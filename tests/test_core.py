@@ -1137,6 +1137,7 @@ def blips(ticks: int) -> dict:
     return {**ENGAGE, "gesture": None, "ticks": 100, "fault": "robot_blips", "blip": ticks}
 
 
+@pytest.mark.fuzz
 @settings(max_examples=150, deadline=None)
 @example(robot0=(0.0, 0.0, 1.0), engage_first=True, session=[blips(8)])
 @example(robot0=(0.0, 0.0, 1.0), engage_first=True, session=[blips(16)])
@@ -1186,6 +1187,7 @@ def test_random_sessions(robot0: tuple, engage_first: bool, session: list) -> No
             world.follow(result)
 
 
+@pytest.mark.fuzz
 @settings(max_examples=100, deadline=None)
 @given(moves=st.lists(st.tuples(*[st.floats(-0.5, 0.5)] * 3), min_size=1, max_size=50))
 def test_operation_reproduces_hand_displacement_through_the_core(moves: list) -> None:

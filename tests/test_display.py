@@ -241,6 +241,7 @@ def test_frames_fill_any_terminal_exactly(
     assert all(len(row) == width for row in frame.rows)
 
 
+@pytest.mark.fuzz
 @given(st.text(max_size=30), st.text(max_size=30))
 @settings(derandomize=True, database=None, deadline=None, max_examples=300)
 def test_telemetry_text_cannot_inject_escapes_or_break_the_layout(gesture: str, fault: str) -> None:

@@ -404,6 +404,7 @@ def _smooth(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return p, v, euler_to_quat(0.2 * math.sin(t), 0.1 * math.cos(2 * t), 0.5 * t)
 
 
+@pytest.mark.fuzz
 @settings(max_examples=40, deadline=None)
 @given(_bunched_stamps(), st.integers(0, 2**32 - 1))
 def test_bunched_stamps_of_a_smooth_flight_end_near_the_truth(

@@ -39,6 +39,8 @@ from teleopd.sim.loopback import loopback_config, scenario
 from tests.helpers import load_script, quiet
 from tests.vectors import natnet_vector
 
+pytestmark = pytest.mark.fuzz  # hypothesis campaigns: the fast loop leaves them to CI
+
 CONFIG = loopback_config()
 
 

@@ -472,12 +472,14 @@ def mutate(data: bytes, mutations: list[tuple[str, int, bytes]]) -> bytes:
     return data
 
 
+@pytest.mark.fuzz
 @given(st.sampled_from(CORPUS), MUTATIONS)
 @FUZZ
 def test_fuzz_mutated_packets(data: bytes, mutations: list[tuple[str, int, bytes]]) -> None:
     check_packet(mutate(data, mutations))
 
 
+@pytest.mark.fuzz
 @given(
     st.one_of(
         st.binary(max_size=96),

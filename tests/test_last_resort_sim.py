@@ -43,7 +43,7 @@ from protocol.telemetry import (
     TRACKING_DIVERGED,
     Status,
 )
-from teleopd.config import Config
+from teleopd.config import Config, load_config
 from teleopd.last_resort import FAULT_OF_STAGE
 from teleopd.links.mavlink import open_link, parse_url
 from teleopd.recording import load_session
@@ -287,6 +287,8 @@ def test_the_fake_flight_controller_lands_under_its_own_loop(tmp_path: Path) -> 
             world_telemetry=ANY_PORT,
         ) as session:
             world = session.world
+            # Without a daemon the world still writes the config of the one it waits for.
+            assert load_config(tmp_path / "teleopd.toml").mavlink.url == config.mavlink.url
             acks: list[Any] = []
             ours = MavlinkCodec(1, 191)
             fc = parse_url(config.mavlink.url)

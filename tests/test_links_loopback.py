@@ -183,8 +183,11 @@ async def natnet_session(transport: Transport, version: Version) -> None:
         assert robot.q == pytest.approx(YAW_90, abs=1e-6)
         assert hand.p == pytest.approx([0.5, 0.0, 1.2], abs=1e-6)
         assert (robot.valid, hand.valid, shoulder.valid) == (True, True, False)
-        assert frame.latency_s == pytest.approx(0.0055, abs=1e-6)
-        assert frame.t == pytest.approx(received - 0.0055, abs=1e-6)
+        # The cameras expose on their grid and the fake sends when its loop gets there: the
+        # stamps' latency is the 5.5 ms the fake's Motive reports plus that loop's lateness.
+        assert frame.latency_s is not None
+        assert 0.0055 - 1e-6 <= frame.latency_s < 0.0055 + 0.01
+        assert frame.t == pytest.approx(received - frame.latency_s, abs=1e-6)
         # robot x is when the fake exposed the frame: our sample time lags it by the transit only
         assert -1e-4 < (frame.t - t0) - robot.p[0] < 0.05
         assert link.client.version == version

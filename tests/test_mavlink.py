@@ -368,6 +368,7 @@ def mutated_frame(draw: st.DrawFn, frames: list[bytes]) -> bytes:
     return bytes(frame[: draw(st.integers(0, len(frame)))]) if draw(st.booleans()) else bytes(frame)
 
 
+@pytest.mark.fuzz
 def test_fuzz_never_raises() -> None:
     frames = valid_frames()
     datagram = st.one_of(st.binary(max_size=80), mutated_frame(frames), st.sampled_from(frames))

@@ -479,6 +479,7 @@ def frames(version: nn.Version) -> st.SearchStrategy:
     )
 
 
+@pytest.mark.fuzz
 @pytest.mark.parametrize("version", FRAME_VERSIONS)
 @settings(max_examples=150, deadline=None)
 @given(data=st.data())
@@ -501,6 +502,7 @@ def descriptions(version: nn.Version) -> st.SearchStrategy:
     )
 
 
+@pytest.mark.fuzz
 @pytest.mark.parametrize("version", [*FRAME_VERSIONS, V42])
 @settings(max_examples=60, deadline=None)
 @given(data=st.data())

@@ -10,6 +10,8 @@ from hypothesis import strategies as st
 
 from protocol import natnet as nn
 
+pytestmark = pytest.mark.fuzz  # hypothesis campaigns: the fast loop leaves them to CI
+
 VECTORS = Path(__file__).parent.parent.parent / "shared" / "vectors" / "natnet-3.0"
 VERSIONS = [(3, 0), (3, 1), (4, 0), (4, 1), (4, 2)]
 PACKETS_PER_TYPE = 10_000

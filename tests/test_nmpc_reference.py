@@ -32,6 +32,7 @@ def test_casadi_dynamics_equal_the_numpy_model_at_random_states() -> None:
         assert np.allclose(symbolic, MODEL.dynamics(state, inputs), rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.flight  # Ipopt flies the model in closed loop for seconds
 def test_holds_hover_with_the_static_allocation() -> None:
     nmpc = ReferenceNmpc(ROBOT, MpcConfig())
     x = MODEL.hover_state(np.array([0.0, 0.0, 1.0]))
@@ -46,6 +47,7 @@ def test_holds_hover_with_the_static_allocation() -> None:
     assert nmpc.failures == 0 and step_ms > 0.0
 
 
+@pytest.mark.flight  # Ipopt flies the model in closed loop for seconds
 def test_a_step_settles_without_overshoot() -> None:
     nmpc = ReferenceNmpc(ROBOT, MpcConfig())
     x, target = MODEL.hover_state(np.zeros(3)), np.array([0.3, 0.0, 0.0])

@@ -319,6 +319,7 @@ tick = st.tuples(
 )
 
 
+@pytest.mark.fuzz
 @settings(max_examples=200, deadline=None)
 @given(start=point, ticks=st.lists(tick, min_size=1, max_size=60))
 def test_filter_invariants(start: tuple[float, float, float], ticks: list) -> None:

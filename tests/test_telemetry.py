@@ -332,18 +332,21 @@ msgpack_values = st.recursive(
 )
 
 
+@pytest.mark.fuzz
 @given(st.sampled_from(list(wire())), msgpack_values)
 @settings(FUZZ, max_examples=800)
 def test_fuzz_one_value_replaced(key: str, value: object) -> None:
     check_datagram(msgpack.packb(wire() | {key: value}, use_bin_type=True))
 
 
+@pytest.mark.fuzz
 @given(st.binary(max_size=64) | st.binary(max_size=64).map(lambda tail: b"\x8d\xa1v\x01" + tail))
 @FUZZ
 def test_fuzz_random_bytes(data: bytes) -> None:
     check_datagram(data)
 
 
+@pytest.mark.fuzz
 @given(st.lists(st.tuples(st.integers(0, 1 << 12), st.integers(1, 255)), min_size=1, max_size=4))
 @FUZZ
 def test_fuzz_flipped_and_truncated_bytes(flips: list[tuple[int, int]]) -> None:

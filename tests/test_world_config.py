@@ -71,6 +71,7 @@ def test_world_rejects_an_empty_rate_list_and_a_missing_file(tmp_path: Path) -> 
         load_world(tmp_path / "absent.toml")
 
 
+@pytest.mark.flight  # `teleopd sim` as a process
 def test_sim_names_the_world_file_in_its_error(tmp_path: Path) -> None:
     world = tmp_path / "bad.toml"
     world.write_text("[plant]\nmass_error_fraction = 0.7\n")

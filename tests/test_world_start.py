@@ -24,6 +24,8 @@ from teleopd.sim.runner import sim_session
 from teleopd.sim.world import World
 from tests.helpers import quiet
 
+pytestmark = pytest.mark.flight  # every test flies the world's plant
+
 ROBOT = RobotConfig()
 START = (np.array([0.0, 0.0, 1.0]), IDENTITY_Q)
 COG_2CM_X = PlantConfig(cog_offset_m=(0.02, 0.0, 0.0))
@@ -152,7 +154,6 @@ def test_the_takeover_of_an_unknown_horizontal_cog_offset_is_bounded() -> None:
     )
 
 
-@pytest.mark.flight
 @pytest.mark.parametrize("start", ["position_hold", "open_loop"])
 def test_the_robot_waits_for_the_daemon_in_position_hold(start: str, tmp_path: Path) -> None:
     """CoG 2 cm off centre, the real daemon (its own process) in the loop: in position hold

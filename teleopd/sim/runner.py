@@ -120,8 +120,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--mocap-hz",
         type=float,
         metavar="HZ",
-        help=f"Motive's frame rate (default {MOCAP_RATE_HZ:.0f}, or the --seed draw's; a multiple "
-        "of the control rate, e.g. 200, lets the control tick phase-lock to the frames)",
+        help=f"Motive's frame rate (default {MOCAP_RATE_HZ:.0f}, or the --seed draw's); the "
+        "control tick runs on every k-th frame at any rate from mpc.min_rate_hz up (README, "
+        "Timing)",
     )
     parser.add_argument(
         "--out", type=Path, default=Path("runs"), metavar="DIR", help="where the run folder goes"
@@ -380,11 +381,15 @@ async def sim_session(
     session = SimSession(world, telemetry, folder, None)
     with scheduling.batch() if yield_cpu else contextlib.nullcontext():
         try:
+            toml = dump_toml(daemon_config(daemon or config, listener.local_address, folder))
+            (folder / "teleopd.toml").write_text(toml)
             if start_daemon:
-                toml = dump_toml(daemon_config(daemon or config, listener.local_address, folder))
-                (folder / "teleopd.toml").write_text(toml)
                 (folder / "daemon.log").write_bytes(b"")
                 session.process = await start_daemon_process(folder)
+            else:
+                echo(
+                    f"the world waits for a daemon: teleopd run --config {folder / 'teleopd.toml'}"
+                )
             yield session
         finally:
             await stop_daemon(session.process)
