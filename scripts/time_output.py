@@ -60,7 +60,9 @@ async def _daemon() -> Daemon:
     if hasattr(daemon, "profile"):  # a tree with output profiles
         from teleopd.outputs import OutputLinks
 
-        links = OutputLinks(daemon.config, daemon._mavlink, daemon.codec, daemon.pilot.on_imu)  # type: ignore[arg-type]
+        links = OutputLinks(
+            daemon.config, daemon._mavlink, daemon.codec, daemon.pilot.on_imu, daemon._now
+        )  # type: ignore[arg-type]
         daemon._output = await daemon.profile.open(links)
     return daemon
 

@@ -219,7 +219,7 @@ class Daemon:
             if self.profile.mavlink_link
             else None
         )
-        links = OutputLinks(config, self._mavlink, self.codec, self.pilot.on_imu)
+        links = OutputLinks(config, self._mavlink, self.codec, self.pilot.on_imu, self._now)
         self._output = await self.profile.open(links)
         self._mocap = await open_natnet(config.mocap, self._on_mocap, timers, network)
         self._glove = await open_glove(config.glove, self._on_glove, network)

@@ -302,7 +302,7 @@ def test_an_output_sends_its_own_setpoints_and_refuses_the_other_kind() -> None:
             return True
 
     codec = MavlinkCodec(1, 191)
-    links = OutputLinks(config, Link(), codec, lambda sample: None)  # type: ignore[arg-type]
+    links = OutputLinks(config, Link(), codec, lambda sample: None, lambda: 0.0)  # type: ignore[arg-type]
     actuator = asyncio.run(output_profile("actuator").open(links))
     pose = asyncio.run(output_profile("pose").open(links))
     thrust = np.full(4, config.robot.thrust_max_n / 2)

@@ -55,13 +55,14 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True, slots=True)
 class OutputLinks:
-    """What the daemon hands a profile's open: the config, the MAVLink link and its codec, and
-    where attitude samples go when the profile reads them itself."""
+    """What the daemon hands a profile's open: the config, the MAVLink link and its codec,
+    where attitude samples go when the profile reads them itself, and the daemon's clock."""
 
     config: Config
     mavlink: MavlinkLink | None  # None when the profile has no mavlink_link
     codec: MavlinkCodec
     on_imu: Callable[[ImuSample], None]
+    now: Callable[[], float]  # the daemon's clock (a virtual one in lockstep)
 
 
 class Output(Protocol):

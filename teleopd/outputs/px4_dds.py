@@ -11,8 +11,7 @@ cannot ask the version (PX4's DDS topics carry none), so the rule only says what
 
 from __future__ import annotations
 
-import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Final
 
 from teleopd.autopilot import Autopilot, Verdict
@@ -33,14 +32,15 @@ def accepts(autopilot: Autopilot) -> Verdict:
 class Px4DdsOutput:
     """The DDS link as an output: setpoints out, PX4's attitude in at each poll."""
 
-    def __init__(self, link: Px4DdsLink) -> None:
+    def __init__(self, link: Px4DdsLink, now: Callable[[], float]) -> None:
         self._link = link
+        self._now = now
 
     def send(self, setpoint: Setpoint) -> bool:
         """One setpoint's motors and servos; TypeError for a pose (the Pilot never makes one)."""
         if not isinstance(setpoint, ActuatorSetpoint):
             raise TypeError(f"profile px4_dds sends actuator setpoints, got {setpoint!r}")
-        return self._link.send(setpoint, time.monotonic())  # stamped on PX4's clock from now
+        return self._link.send(setpoint, self._now())  # stamped on PX4's clock from now
 
     def poll(self, now: float) -> None:
         """PX4's attitude and rates to the estimator."""
@@ -68,7 +68,7 @@ async def open_output(links: OutputLinks) -> Px4DdsOutput:
         raise ValueError(f"{MISSING} (pip install 'teleopd[px4]'): {error}") from None
     config = links.config
     codec = px4_codec_from_config(config.px4, config.robot)
-    return Px4DdsOutput(Px4DdsLink(config.px4, codec, links.on_imu, time.monotonic()))
+    return Px4DdsOutput(Px4DdsLink(config.px4, codec, links.on_imu, links.now()), links.now)
 
 
 PROFILE: Final = Profile(
