@@ -33,7 +33,12 @@ Session rules (the NatNet SDK's NatNetClient.py, plus what a daemon near a flyin
   not scheduled for a while, then read them all at once) keep their own times, 1/rate apart,
   instead of all getting about the same ``now``: samples a few microseconds apart carrying
   real motion would make the estimator see large speeds. Network transit is not included (not
-  measurable).
+  measurable). Sample times keep the frames' order (``FrameClock``): when that smallest delay
+  falls by more than a frame interval (frames waited in the buffer while the daemon started,
+  then one comes through at once), a newer frame whose latency is longer would otherwise be
+  placed before the older one and dropped as out of order; it is placed at least half its
+  exposure interval after it instead, but never after ``now`` (frames read in one burst stay
+  close together), so the offset converges over a few frames.
 
 Every rejected datagram is counted by reason in ``rejections`` (REASONS); the links add
 ``disallowed_source`` to the same dict before anything is decoded.
@@ -190,6 +195,27 @@ class MocapStatus:
         return tuple(faults)
 
 
+class FrameClock:
+    """Local sample times of stamped frames, in frame order (the module doc's sample time)."""
+
+    def __init__(self) -> None:
+        """No frame seen yet."""
+        self._transmit = ClockMap()
+        self._last: tuple[float, float] | None = None  # the newest frame's exposure (s), t
+
+    def sample_time(self, transmit_s: float, latency_s: float, now: float) -> float:
+        """The local time of the exposure of a frame transmitted at transmit_s (remote s)
+        latency_s after it, received now."""
+        t = self._transmit.local(transmit_s, now) - latency_s
+        exposure_s = transmit_s - latency_s
+        if self._last is not None:
+            last_exposure, last_t = self._last
+            if exposure_s > last_exposure:  # the next frame of the sequence, by the cameras
+                t = min(max(t, last_t + 0.5 * (exposure_s - last_exposure)), now)
+        self._last = (exposure_s, t)
+        return t
+
+
 class MocapClient:
     """One NatNet client session, sans-I/O: bytes and ``now`` in, bytes and events out."""
 
@@ -210,7 +236,7 @@ class MocapClient:
         self._connect_due = math.inf
         self._modeldef_due = math.inf
         self._keepalive_due = math.inf
-        self._transmit_clock = ClockMap()
+        self._frame_clock = FrameClock()
         self.rejections: dict[str, int] = dict.fromkeys(REASONS, 0)
 
     @property
@@ -304,7 +330,7 @@ class MocapClient:
         self.server, self._version = info, info.version
         self._alive_at = now
         self._new_sequence = True
-        self._transmit_clock = ClockMap()  # the clock (its rate, its host) may be another now
+        self._frame_clock = FrameClock()  # the clock (its rate, its host) may be another now
         if first:
             return [ServerConnected(info)]
         events: list[MocapEvent] = []
@@ -377,5 +403,4 @@ class MocapClient:
         latency = (frame.stamp_transmit - exposure) / clock_hz
         if not 0.0 <= latency <= MAX_LATENCY_S:
             return now, None
-        transmitted = self._transmit_clock.local(frame.stamp_transmit / clock_hz, now)
-        return transmitted - latency, latency
+        return self._frame_clock.sample_time(frame.stamp_transmit / clock_hz, latency, now), latency

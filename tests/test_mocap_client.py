@@ -3,6 +3,7 @@
 import math
 import struct
 
+import numpy as np
 import pytest
 
 from protocol import natnet as nn
@@ -271,6 +272,29 @@ def test_sample_time_is_corrected_by_the_real_frame_latency() -> None:
     assert got.latency_s == pytest.approx(latency, abs=1e-12)
     assert got.t == pytest.approx(50.0 - latency, abs=1e-12)
     assert got.bodies["robot"].t == got.t
+
+
+def test_frames_read_in_a_burst_keep_their_order_and_then_their_stamped_times() -> None:
+    """Motive streams at 120 Hz with a latency that varies by 2 ms; the daemon, starting, reads
+    the first 30 frames at once, then each as it comes. Every sample time is after the last one
+    and never after its receive time; once the frames come at their interval they are at least
+    half of it apart, and once they come promptly each is its exposure again (on this clock,
+    which is the receiver's)."""
+    c = client()  # clock 1 MHz
+    interval_us = 8_333
+    exposures = [1_000_000 + k * interval_us for k in range(1, 61)]
+    transmits = [e + (5_500 if k % 2 else 7_500) for k, e in enumerate(exposures)]
+    burst_at = (transmits[29] + 20) * 1e-6
+    received = [burst_at + k * 1e-6 for k in range(30)] + [(x + 100) * 1e-6 for x in transmits[30:]]
+    times = []
+    for k, (mid, transmit, now) in enumerate(zip(exposures, transmits, received, strict=True)):
+        (got,) = frames_of(c.on_command_datagram(frame(k + 1, V41, (), mid, transmit), now))
+        assert got.t <= now
+        times.append(got.t)
+    assert min(np.diff(times)) > 0.0
+    assert min(np.diff(times[29:])) >= 0.5 * interval_us * 1e-6 - 1e-9
+    settled = np.array(times[40:]) - np.array(exposures[40:]) * 1e-6
+    assert np.abs(settled).max() <= 100e-6 + 1e-9  # the transit the stamps cannot see
 
 
 @pytest.mark.parametrize(
