@@ -542,6 +542,10 @@ class MpcConfig(Section):
     """Refresh the QP's dynamics once the linearization point moved this much (rad, or relative)."""
     max_position_error_m: PositiveFloat = 0.5
     """The QP sees the target at most this far away (a carrot): short solves after a target jump."""
+    max_attitude_error_rad: Annotated[float, Field(gt=0.0, le=math.pi)] = math.pi
+    """The QP sees the target attitude at most this far turned away (an attitude carrot), where
+    the model linearized at the measured attitude still predicts the thrust's direction; pi:
+    no cap."""
     feedforward: bool = True
     """Track the target's own velocity and body rate (filtered differences), not rest."""
     feedforward_time_constant_s: PositiveFloat = 0.1

@@ -20,6 +20,7 @@ ROBOT = RobotConfig()
 # A generous budget keeps closed-loop runs deterministic on a busy machine; the budget itself
 # is tested on its own below.
 CFG = MpcConfig(time_budget_ms=1000.0)
+CAPPED = CFG.model_copy(update={"max_attitude_error_rad": 0.5})  # an attitude carrot
 HOVER_THRUST = 3.04 * 9.798 / 4.0
 PITCH_90 = quat_from_axis_angle((0.0, 1.0, 0.0), 0.5 * math.pi)
 
@@ -39,9 +40,10 @@ def fly(
     seconds: float,
     plant: RobotModel | None = None,
     disturbance: np.ndarray | None = None,
+    cfg: MpcConfig = CFG,
 ) -> Flight:
     """Start level at rest at the origin and fly toward the target for some seconds."""
-    mpc = Mpc(ROBOT, CFG)
+    mpc = Mpc(ROBOT, cfg)
     plant = plant if plant is not None else mpc.model
     x = mpc.model.hover_state(np.zeros(3))
     states, commands, results = [], [], []
@@ -110,6 +112,18 @@ def test_reaches_and_holds_ninety_degrees_of_pitch() -> None:
     # Pitched 90°, the rotors push along world z by tilting near ±90°: far from level hover.
     assert np.abs(flight.commands[-1, 4:]).min() > 1.0
     assert_within_limits(flight.commands)
+
+
+def test_the_attitude_carrot_keeps_a_large_turn_from_wandering() -> None:
+    """Beyond max_attitude_error_rad the model linearized at the measured attitude mispredicts
+    the thrust's direction; with the target seen no farther than 0.5 rad, the 90° step wanders
+    less than with it seen whole (the default), and still reaches and holds the attitude."""
+    assert CFG.max_attitude_error_rad == math.pi  # the default: no cap, the paper's MPC
+    uncapped = fly(np.zeros(3), PITCH_90, 6.0)
+    capped = fly(np.zeros(3), PITCH_90, 6.0, cfg=CAPPED)
+    wander = [np.abs(f.states[:, :3]).max() for f in (capped, uncapped)]
+    assert wander[0] < 0.9 * wander[1]
+    assert angles_deg(capped, PITCH_90)[400:].max() < 2.0
 
 
 def test_limits_hold_for_a_violent_target() -> None:
@@ -385,12 +399,13 @@ def test_an_unusable_prediction_prepares_nothing_and_the_tick_builds_its_own() -
 
 def test_the_float_written_reference_is_the_quaternion_algebra() -> None:
     """_reference and hold_input, written on Python floats for speed, agree with the chart's
-    definition in quaternion and matrix algebra at random states, targets and motions."""
+    definition in quaternion and matrix algebra at random states, targets and motions; a target
+    turned farther than max_attitude_error_rad is seen that far about the same axis."""
     from teleopd.control.model import ES, ETH, EV, EW, P, Q, S, V, W
     from teleopd.control.mpc import carrot, hold_input
     from teleopd.geometry import cross3, quat_conj, quat_mul, quat_to_matrix
 
-    mpc = Mpc(ROBOT, CFG)
+    mpc = Mpc(ROBOT, CAPPED)
     rng = np.random.default_rng(7)
     for _ in range(200):
         x = rng.normal(size=17)
@@ -407,7 +422,9 @@ def test_the_float_written_reference_is_the_quaternion_algebra() -> None:
         want = np.zeros(20)
         want[:3] = carrot(target_p - x[P], CFG.max_position_error_m)
         want[EV] = mpc.motion.velocity - x[V]
-        want[ETH] = 2.0 * turn[1:]
+        angle = 2.0 * math.acos(min(1.0, turn[0]))  # the target's turn, seen capped
+        seen = quat_from_axis_angle(turn[1:], min(angle, CAPPED.max_attitude_error_rad))
+        want[ETH] = 2.0 * seen[1:]
         want[EW] = quat_to_matrix(turn) @ omega - x[W]
         want[ES] = servo - x[S]
         np.testing.assert_allclose(mpc._ref, want, rtol=0, atol=1e-12)

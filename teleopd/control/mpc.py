@@ -26,7 +26,9 @@ iterations); a 2 % change of the Jacobians is far below what the 100 Hz feedback
 warm-starts from its last iterates with over-relaxation off (alpha = 1): from a warm start it
 converges in 1-5 iterations where the default 1.6 needs 10-20. A target farther than
 ``max_position_error_m`` is seen at that distance (a carrot), which keeps the speed limit slack
-and the solve short after a target jump.
+and the solve short after a target jump; likewise a target turned farther than
+``max_attitude_error_rad`` (off by default) is seen turned that far, where the linearization
+still predicts the thrust's direction (docs/brisk.md).
 
 Real-time iteration: ``prepare`` builds the tick's QP ahead of it, around the state the estimator
 predicts for the tick's time; the tick (``step``) then starts it from the measurement, z_0 =
@@ -340,6 +342,19 @@ def carrot(gap: Array, limit: float) -> Array:
     return gap * (limit / length) if length > limit else gap
 
 
+def attitude_carrot(
+    ex: float, ey: float, ez: float, half_limit: float
+) -> tuple[float, float, float]:
+    """vec(e) of the attitude error e (w >= 0) turned back to at most 2 half_limit rad about its
+    own axis: a target turned far away is seen that far, as ``carrot`` does for position."""
+    norm = math.sqrt(ex * ex + ey * ey + ez * ez)
+    most = math.sin(half_limit)
+    if norm <= most:
+        return ex, ey, ez
+    scale = most / norm
+    return ex * scale, ey * scale, ez * scale
+
+
 def hold_input(model: RobotModel, allocator: Allocator, q: Array, dist: Array) -> Allocation:
     """Static allocation of the wrench that holds attitude q still against gravity and d̂.
 
@@ -383,6 +398,7 @@ class Mpc:
             + [0.0] * 4  # rotor thrust: weighed as the commanded input
         )
         self._wc = mpc.w_servo_cmd_minus_angle
+        self._half_turn_limit = 0.5 * mpc.max_attitude_error_rad
         # Decision vector: z_1..z_N, then w_0..w_(N-1), then the slacks of steps 1..N.
         self._iw = n * NE
         self._is = n * (NE + NU)
@@ -726,10 +742,11 @@ class Mpc:
         if math.copysign(1.0, ew) < 0.0:
             ew, ex, ey, ez = -ew, -ex, -ey, -ez
         rx, ry, rz = rotate_f((ew, ex, ey, ez), (ox, oy, oz))
+        cx, cy, cz = attitude_carrot(ex, ey, ez, self._half_turn_limit)
         self._ref[:ES.stop] = [
             gx, gy, gz,
             mx - vx, my - vy, mz - vz,
-            2.0 * ex, 2.0 * ey, 2.0 * ez,
+            2.0 * cx, 2.0 * cy, 2.0 * cz,
             rx - wx, ry - wy, rz - wz,
             s0 - a0, s1 - a1, s2 - a2, s3 - a3,
         ]  # fmt: skip
