@@ -2,17 +2,57 @@
 
 from __future__ import annotations
 
+import random
 import socket
+from pathlib import Path
 
 from teleopd.config import Config
 
+LOWEST_PORT = 10000
+"""Free ports are picked from here up to below the kernel's ephemeral range."""
+EPHEMERAL_RANGE = Path("/proc/sys/net/ipv4/ip_local_port_range")
+_PICKS = 1000  # tries before giving up on the range and taking a port the kernel picks
+_RANDOM = random.SystemRandom()  # not the shared generator: forked workers inherit its state
+_handed_out: set[int] = set()
+
+
+def _below_ephemeral() -> range:
+    """Ports the kernel never hands out on its own (to a bind to port 0 or a connect)."""
+    try:
+        first = int(EPHEMERAL_RANGE.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        first = 32768  # Linux's default
+    return range(LOWEST_PORT, max(LOWEST_PORT + 1, first))
+
 
 def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that nothing is bound to right now."""
+    """A UDP port on 127.0.0.1 that nothing is bound to right now and that this process has not
+    handed out before.
+
+    It comes from below the kernel's ephemeral range: a port the kernel picked for a probe is
+    its to give again, to any socket bound to port 0 or connected before ours binds it (a
+    test's world once found its Motive port so taken).
+    """
+    ports = _below_ephemeral()
+    for _ in range(_PICKS):
+        port = _RANDOM.choice(ports)
+        if port not in _handed_out and _bindable(port):
+            _handed_out.add(port)
+            return port
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
-        port: int = probe.getsockname()[1]
-        return port
+        picked: int = probe.getsockname()[1]
+        return picked
+
+
+def _bindable(port: int) -> bool:
+    """Nothing is bound to 127.0.0.1:port over UDP right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+        return True
 
 
 def on_free_ports(config: Config) -> Config:
