@@ -342,13 +342,11 @@ def carrot(gap: Array, limit: float) -> Array:
     return gap * (limit / length) if length > limit else gap
 
 
-def attitude_carrot(
-    ex: float, ey: float, ez: float, half_limit: float
-) -> tuple[float, float, float]:
-    """vec(e) of the attitude error e (w >= 0) turned back to at most 2 half_limit rad about its
-    own axis: a target turned far away is seen that far, as ``carrot`` does for position."""
+def attitude_carrot(ex: float, ey: float, ez: float, most: float) -> tuple[float, float, float]:
+    """vec(e) of the attitude error e (w >= 0) turned back about its own axis to |vec(e)| <= most
+    (the sine of half the largest turn): a target turned far away is seen that far, as
+    ``carrot`` does for position."""
     norm = math.sqrt(ex * ex + ey * ey + ez * ez)
-    most = math.sin(half_limit)
     if norm <= most:
         return ex, ey, ez
     scale = most / norm
@@ -398,7 +396,7 @@ class Mpc:
             + [0.0] * 4  # rotor thrust: weighed as the commanded input
         )
         self._wc = mpc.w_servo_cmd_minus_angle
-        self._half_turn_limit = 0.5 * mpc.max_attitude_error_rad
+        self._most_turn = math.sin(0.5 * mpc.max_attitude_error_rad)  # |vec(e)| at the cap
         # Decision vector: z_1..z_N, then w_0..w_(N-1), then the slacks of steps 1..N.
         self._iw = n * NE
         self._is = n * (NE + NU)
@@ -742,7 +740,7 @@ class Mpc:
         if math.copysign(1.0, ew) < 0.0:
             ew, ex, ey, ez = -ew, -ex, -ey, -ez
         rx, ry, rz = rotate_f((ew, ex, ey, ez), (ox, oy, oz))
-        cx, cy, cz = attitude_carrot(ex, ey, ez, self._half_turn_limit)
+        cx, cy, cz = attitude_carrot(ex, ey, ez, self._most_turn)
         self._ref[:ES.stop] = [
             gx, gy, gz,
             mx - vx, my - vy, mz - vz,

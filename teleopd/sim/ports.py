@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import random
 import socket
 from pathlib import Path
@@ -16,6 +17,7 @@ _RANDOM = random.SystemRandom()  # not the shared generator: forked workers inhe
 _handed_out: set[int] = set()
 
 
+@functools.cache
 def _below_ephemeral() -> range:
     """Ports the kernel never hands out on its own (to a bind to port 0 or a connect)."""
     try:
@@ -36,23 +38,25 @@ def free_udp_port() -> int:
     ports = _below_ephemeral()
     for _ in range(_PICKS):
         port = _RANDOM.choice(ports)
-        if port not in _handed_out and _bindable(port):
+        if port not in _handed_out and _probe(port) is not None:
             _handed_out.add(port)
             return port
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        picked: int = probe.getsockname()[1]
-        return picked
+    picked = _probe(0)  # the kernel's pick, as a last resort
+    if picked is None:
+        raise OSError("no free UDP port on 127.0.0.1")
+    return picked
 
 
-def _bindable(port: int) -> bool:
-    """Nothing is bound to 127.0.0.1:port over UDP right now."""
+def _probe(port: int) -> int | None:
+    """The UDP port a bind to 127.0.0.1:port gets (port 0: the kernel picks), released again;
+    None if something is bound to it."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         try:
             probe.bind(("127.0.0.1", port))
         except OSError:
-            return False
-        return True
+            return None
+        bound: int = probe.getsockname()[1]
+        return bound
 
 
 def on_free_ports(config: Config) -> Config:
