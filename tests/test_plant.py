@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -267,3 +268,40 @@ def test_a_cog_shifted_mid_flight_acts_as_one_set_from_the_start() -> None:
     assert float(np.linalg.norm(tumbled.omega)) > 0.5  # the offset does tip it
     np.testing.assert_allclose(shifted.state().omega, tumbled.omega, rtol=1e-3, atol=1e-9)
     np.testing.assert_allclose(shifted.state().p, tumbled.p, atol=1e-5)
+
+
+def _step_by_step(plant: Plant, t: float) -> None:
+    """The plain form of Plant.step_until: one MuJoCo step at a time, each delivering the
+    commands due at its start and setting wind plus gust."""
+    o, data = plant.options, plant.data
+    half = 0.5 * plant.model.opt.timestep
+    while data.time < t - half:
+        while plant._pending and plant._pending[0][0] <= data.time + half:
+            _, thrust, servo = plant._pending.popleft()
+            plant._actuate(thrust, servo)
+        gust = o.gust_amplitude_n * np.sin(plant._gust_omega * data.time + plant._gust_phase)
+        plant._force[:] = plant._wind + gust
+        mujoco.mj_step(plant.model, data)
+
+
+@pytest.mark.parametrize("gust_n", [0.0, 0.5])
+def test_stepping_between_commands_in_one_call_is_the_step_by_step_flight(gust_n: float) -> None:
+    options = PlantConfig(
+        wind_force_n=(0.7, -0.4, 0.0), gust_amplitude_n=gust_n, command_latency_s=0.0137
+    )
+    batched, plain = Plant(ROBOT, options, seed=3), Plant(ROBOT, options, seed=3)
+    rng = np.random.default_rng(0)
+    t = 0.0
+    for _ in range(60):  # commands at irregular times, read at other irregular times
+        thrust = HOVER * (1.0 + 0.1 * rng.standard_normal(4))
+        servo = 0.2 * rng.standard_normal(4)
+        for plant in (batched, plain):
+            plant.apply(thrust, servo, t)
+        for _ in range(int(rng.integers(1, 4))):
+            t += float(rng.uniform(0.0004, 0.0123))
+            batched.step_until(t)
+            _step_by_step(plain, t)
+            assert batched.data.time == plain.data.time
+    np.testing.assert_array_equal(batched.data.qpos, plain.data.qpos)
+    np.testing.assert_array_equal(batched.data.qvel, plain.data.qvel)
+    np.testing.assert_array_equal(batched.data.act, plain.data.act)

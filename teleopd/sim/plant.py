@@ -35,7 +35,14 @@ import numpy as np
 
 from teleopd.config import PlantConfig, RobotConfig
 from teleopd.control.airframe import Airframe, Array
-from teleopd.geometry import IDENTITY_Q, quat_exp, quat_mul, quat_normalize, quat_to_matrix
+from teleopd.geometry import (
+    IDENTITY_Q,
+    all_finite,
+    quat_exp,
+    quat_mul,
+    quat_normalize,
+    quat_to_matrix,
+)
 
 _ROTOR_MASS_KG = 1e-3
 _ROTOR_INERTIA_KG_M2 = 1e-6
@@ -136,9 +143,10 @@ class Plant:
         self._gust_phase = self._rng.uniform(0.0, 2.0 * math.pi, 3)
         self._gust_omega = 2.0 * math.pi * options.gust_frequency_hz
         self._wind = np.array(options.wind_force_n, dtype=float)
+        self._gusty = options.gust_amplitude_n > 0.0
         self._gust = np.empty(3)
         base = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "base")
-        self._force = self.data.xfrc_applied[base, :3]  # a view: written in place every step
+        self._force = self.data.xfrc_applied[base, :3]  # a view: the wind, plus each step's gust
         tilts = [f"tilt{i}" for i in range(4)]
         ids = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in tilts]
         self._servo_qpos = self.model.jnt_qposadr[ids]
@@ -202,6 +210,7 @@ class Plant:
         self.data.qpos[self._servo_qpos] = self.data.ctrl[self._servo_ctrl]
         self.data.act[self._rotor_act] = self.data.ctrl[self._rotor_ctrl]
         self._pending.clear()
+        self._force[:] = self._wind  # mj_resetData zeroed it; steps add the gust, if any
         mujoco.mj_forward(self.model, self.data)
 
     def apply(self, thrust: Array, servo_cmd: Array, now: float) -> None:
@@ -209,26 +218,38 @@ class Plant:
         thrust, servo_cmd = np.asarray(thrust, dtype=float), np.asarray(servo_cmd, dtype=float)
         if thrust.shape != (4,) or servo_cmd.shape != (4,):
             raise ValueError("thrust and servo_cmd must have 4 values each")
-        if not (np.all(np.isfinite(thrust)) and np.all(np.isfinite(servo_cmd))):
+        if not (all_finite(thrust) and all_finite(servo_cmd)):
             raise ValueError(f"non-finite command: thrust {thrust}, servo {servo_cmd}")
         self._pending.append((now + self.options.command_latency_s, thrust, servo_cmd))
 
-    def _step(self) -> None:
-        """One physics step: deliver due commands, set the disturbance force, integrate."""
-        t = self.data.time
-        due = t + 0.5 * self.model.opt.timestep
-        while self._pending and self._pending[0][0] <= due:
-            _, thrust, servo = self._pending.popleft()
-            self._actuate(thrust, servo)
+    def step_until(self, t: float) -> None:
+        """Integrate until simulation time t (to the nearest step): each command from the step
+        nearest its due time on, the gust (if any) set at every step's start.
+
+        Between two commands without gusts the steps go to MuJoCo as one call (``nstep``),
+        which halves a step's cost (docs/performance.md#plant).
+        """
+        model, data, pending = self.model, self.data, self._pending
+        half = 0.5 * model.opt.timestep
+        while data.time < t - half:
+            while pending and pending[0][0] <= data.time + half:
+                _, thrust, servo = pending.popleft()
+                self._actuate(thrust, servo)
+            steps = _steps_before(t, data.time, half)
+            if pending:
+                steps = max(1, min(steps, _steps_before(pending[0][0], data.time, half)))
+            if self._gusty:
+                for _ in range(steps):
+                    self._set_gust(data.time)
+                    mujoco.mj_step(model, data)
+            else:
+                mujoco.mj_step(model, data, steps)
+
+    def _set_gust(self, t: float) -> None:
+        """The disturbance force at time t: the wind plus each axis's sinusoidal gust."""
         np.sin(self._gust_omega * t + self._gust_phase, out=self._gust)
         self._gust *= self.options.gust_amplitude_n
         np.add(self._wind, self._gust, out=self._force)
-        mujoco.mj_step(self.model, self.data)
-
-    def step_until(self, t: float) -> None:
-        """Integrate until simulation time t (to the nearest step)."""
-        while self.data.time < t - 0.5 * self.model.opt.timestep:
-            self._step()
 
     def advance(self, dt: float) -> None:
         """Integrate dt seconds."""
@@ -262,3 +283,8 @@ class Plant:
         """What the flight controller streams now: attitude (body->world) and body rates, noisy."""
         omega = self.data.qvel[3:6] + self._rng.normal(0.0, self.options.imu_rate_noise_rad_s, 3)
         return quat_normalize(self.data.qpos[3:7]), omega
+
+
+def _steps_before(t: float, now: float, half_step: float) -> int:
+    """How many steps from now end before the step nearest time t begins (at least 0)."""
+    return max(0, math.ceil((t - half_step - now) / (2.0 * half_step)))

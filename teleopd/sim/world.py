@@ -290,7 +290,7 @@ class World:
         self.trace.command(self.clock(now))
         if self._flying_itself():
             return
-        self.plant.apply(thrust, servo, max(self.clock(now), self.plant.state().t))
+        self.plant.apply(thrust, servo, max(self.clock(now), self.plant.time))
 
     def _on_heartbeat(self, system: int, component: int, now: float) -> None:
         """A companion's HEARTBEAT (teleopd's is system 1, component 191 by default)."""
@@ -327,7 +327,7 @@ class World:
         """Stop the rotors (servos to zero) for good."""
         self._landing = None
         self.trace.rotors_off_t = t
-        self.plant.apply(np.zeros(4), np.zeros(4), max(t, self.plant.state().t))
+        self.plant.apply(np.zeros(4), np.zeros(4), max(t, self.plant.time))
 
     def _fly_landing(self, t: float) -> None:
         """The flight controller's own landing: down at LAND_SPEED_M_S, level, then rotors off."""
