@@ -1,10 +1,14 @@
 """Small helpers the test modules share (defined once here)."""
 
 import importlib.util
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import numpy as np
+
+from teleopd.control.mpc import PREPARED_WITHIN_S
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -25,6 +29,21 @@ def load_script(name: str) -> ModuleType:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def ticks_on_their_prepared_time(records: Iterable[Mapping[str, Any]]) -> tuple[int, int]:
+    """Of a flight log's control ticks that came after a preparation: how many ran within
+    PREPARED_WITHIN_S of the time it was made for (only those can use it), and how many there
+    were."""
+    on_time = after_one = 0
+    prepared_for: float | None = None
+    for record in records:
+        if record["kind"] == "prepare":
+            prepared_for = record["at"]
+        elif record["kind"] == "control" and prepared_for is not None:
+            after_one += 1
+            on_time += abs(record["now"] - prepared_for) <= PREPARED_WITHIN_S
+    return on_time, after_one
 
 
 CAMPAIGN_JSON_KEYS = {

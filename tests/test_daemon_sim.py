@@ -27,7 +27,7 @@ from teleopd.scenario import Scenario
 from teleopd.sim import scheduling
 from teleopd.sim.loopback import loopback_config, scenario
 from teleopd.sim.runner import FLIGHT_LOGS, SimSession, sim_session
-from tests.helpers import quiet
+from tests.helpers import quiet, ticks_on_their_prepared_time
 
 pytestmark = pytest.mark.flight  # starts processes or flies the simulated world
 
@@ -118,7 +118,7 @@ def test_daemon_flies_the_world_in_operation_mode(
     """Heartbeats at 1 Hz, setpoints at >= 95 Hz, Operation on a held gesture, the robot follows
     the hand's displacement (0.3, 0, 0.2) m, the exit gesture returns to idle, SIGTERM exits 0;
     with Motive at 120 Hz the control tick runs on every frame, at 200 Hz on every second one;
-    either way nearly every setpoint's MPC problem was built before its tick."""
+    either way every tick that ran on the time its MPC problem was prepared for used it."""
     result = asyncio.run(_follow(loopback_config(), tmp_path, mocap_rate_hz=mocap_rate_hz))
     locks = re.findall(
         r"phase-locked to mocap frames at ([\d.]+) Hz: (every [a-z ]*frame), ([\d.]+) Hz",
@@ -128,10 +128,15 @@ def test_daemon_flies_the_world_in_operation_mode(
     assert float(locks[-1][0]) == pytest.approx(mocap_rate_hz, rel=0.02)
     assert float(locks[-1][2]) == pytest.approx(control_hz, rel=0.02)
     stats = json.loads((tmp_path / "daemon-stats.json").read_text())
-    assert stats["prepared_setpoints"] >= 0.9 * stats["setpoints"] > 0
+    records = load_session(tmp_path / FLIGHT_LOGS).records
+    # Every tick that ran on the time its QP was prepared for started from that preparation.
+    # How many ran on time is the host's jitter (93-99 % on a quiet VM, 84 % in a loaded CI
+    # run); half only catches preparations made for times off the tick grid. Lockstep, with no
+    # jitter, checks that every tick is on it (test_lockstep).
+    on_time, prepared_before = ticks_on_their_prepared_time(records)
+    assert stats["prepared_setpoints"] == on_time >= 0.5 * prepared_before > 0
     # The control tick runs the mode tick on its own 50 Hz deadlines: in the first control tick
     # at or after each, so each interval is 20 ms give or take one control period.
-    records = load_session(tmp_path / FLIGHT_LOGS).records
     ticks = np.array([r["now"] for r in records if r["kind"] == "tick"])
     controls = np.array([r["now"] for r in records if r["kind"] == "control"])
     assert len(ticks) / (ticks[-1] - ticks[0]) == pytest.approx(50.0, rel=0.02)

@@ -14,13 +14,14 @@ import pytest
 
 from teleopd.cli import main
 from teleopd.config import load_config, load_world
+from teleopd.pilot import ActuatorSetpoint, Pilot
 from teleopd.recording import Record, Session, load_session
-from teleopd.replay import compare, replay
+from teleopd.replay import compare, pilot_calls, replay
 from teleopd.scenario import load_scenario
 from teleopd.sim import lockstep
 from teleopd.sim.randomization import draw_world
 from teleopd.sim.runner import DEFAULT_CONFIG, DEFAULT_WORLD, FLIGHT_LOGS, scenario_path
-from tests.helpers import CAMPAIGN_JSON_KEYS
+from tests.helpers import CAMPAIGN_JSON_KEYS, ticks_on_their_prepared_time
 
 pytestmark = pytest.mark.flight  # flies the simulated world
 
@@ -88,6 +89,21 @@ def test_a_lockstep_flight_replays_to_the_bit(twice: tuple[Path, Path]) -> None:
     assert report.problems == [] and report.overruns_repeated == 0
     assert report.targets.identical and report.commands.identical and report.modes_same
     assert report.commands.rows > 2000
+
+
+def test_every_tick_on_a_jitter_free_clock_uses_its_preparation(twice: tuple[Path, Path]) -> None:
+    """Each control tick runs at the time the one before prepared its QP for (the phase lock's
+    expected frame arrival), and so starts from that preparation: the whole tick's build is
+    off the path from frame to setpoint. The real-time test checks the same on the ticks the
+    host let run on time (test_daemon_sim)."""
+    session = load_session(twice[0] / FLIGHT_LOGS)
+    on_time, prepared_before = ticks_on_their_prepared_time(session.records)
+    assert on_time == prepared_before > 2000
+    pilot = Pilot(session.config, mpc_time_budget=False)
+    results = [(kind, call()) for kind, call in pilot_calls(session, pilot)]
+    setpoints = [setpoint for kind, setpoint in results if kind == "control"]
+    actuators = [s for s in setpoints if isinstance(s, ActuatorSetpoint)]
+    assert sum(s.mpc_prepared for s in actuators) == len(actuators) == on_time
 
 
 def test_the_daemon_links_ran_on_the_virtual_network(twice: tuple[Path, Path]) -> None:
