@@ -58,12 +58,13 @@ def test_a_quick_run_gives_every_figure_finite_and_sane() -> None:
         assert figures[f"{prefix}rmse_p_m"] < 0.2
         assert figures[f"{prefix}rmse_att_deg"] < 10.0
     assert figures["disturbed_steady_error_m"] < 0.05
-    for key in ("brisk_rmse_p_m", "brisk_rmse_att_deg", "turn_settle_s", "brisk_turn_settle_s"):
+    for key in ("brisk_rmse_p_m", "brisk_rmse_att_deg", "brisk_turn_settle_s"):
         assert key in figures
     for prefix in ("", "disturbed_"):
         assert 0.0 < figures[f"{prefix}brisk_rmse_p_m"] < 0.2
         assert 0.0 < figures[f"{prefix}brisk_rmse_att_deg"] < 20.0
-    assert 0.0 < figures["turn_settle_s"] <= 0.5 * bench.QUICK.pitch_s
+    for key in ("turn_settle_s", "disturbed_turn_settle_s", "late_turn_settle_s"):
+        assert 0.0 < figures[key] <= 0.5 * bench.QUICK.pitch_s
 
 
 def test_the_brisk_hand_peaks_at_its_speed_and_rate_and_pitches_60_and_90_degrees() -> None:

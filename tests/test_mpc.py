@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import osqp
 import pytest
 
+from teleopd.bench.mpc import ModelFlight, fly_model
 from teleopd.config import MpcConfig, RobotConfig
 from teleopd.control.allocation import PdController
 from teleopd.control.model import RobotModel, discretize
@@ -25,15 +25,6 @@ HOVER_THRUST = 3.04 * 9.798 / 4.0
 PITCH_90 = quat_from_axis_angle((0.0, 1.0, 0.0), 0.5 * math.pi)
 
 
-@dataclass
-class Flight:
-    """What a closed-loop run logged at every control tick."""
-
-    states: np.ndarray  # (ticks, 17), after the tick's 10 ms of flight
-    commands: np.ndarray  # (ticks, 8)
-    results: list[MpcResult]
-
-
 def fly(
     target_p: np.ndarray,
     target_q: np.ndarray,
@@ -41,21 +32,9 @@ def fly(
     plant: RobotModel | None = None,
     disturbance: np.ndarray | None = None,
     cfg: MpcConfig = CFG,
-) -> Flight:
+) -> ModelFlight:
     """Start level at rest at the origin and fly toward the target for some seconds."""
-    mpc = Mpc(ROBOT, cfg)
-    plant = plant if plant is not None else mpc.model
-    x = mpc.model.hover_state(np.zeros(3))
-    states, commands, results = [], [], []
-    for tick in range(round(seconds * 100)):
-        result = mpc.step(x, target_p, target_q, tick * 0.01)
-        u = np.concatenate((result.thrust, result.servo_cmd))
-        for _ in range(10):
-            x = plant.step(x, u, 1e-3, disturbance)
-        states.append(x)
-        commands.append(u)
-        results.append(result)
-    return Flight(np.array(states), np.array(commands), results)
+    return fly_model(ROBOT, cfg, target_p, target_q, seconds, plant, disturbance)
 
 
 def assert_within_limits(commands: np.ndarray) -> None:
@@ -65,7 +44,7 @@ def assert_within_limits(commands: np.ndarray) -> None:
     assert np.abs(commands[:, 4:]).max() <= math.pi
 
 
-def angles_deg(flight: Flight, target_q: np.ndarray) -> np.ndarray:
+def angles_deg(flight: ModelFlight, target_q: np.ndarray) -> np.ndarray:
     """Attitude error to target_q at every tick, degrees."""
     return np.degrees([quat_error_angle(s[6:10], target_q) for s in flight.states])
 

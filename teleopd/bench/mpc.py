@@ -21,8 +21,9 @@ hold after the step to its end; the same after the 90° turns (``turn_settle_err
 scenario only) measures how far the turn's slow tail has come instead. The brisk figures: the
 largest per-axis Operation RMSE on the nominal and the disturbed plant; ``turn_settle_s``, the
 longest time from the 90° pitch step (or its return) until the attitude error stays within
-``SETTLE_DEG`` (capped at the hold's length when it never does), and ``brisk_turn_settle_s``,
-the same from the end of the brisk hand's 90° pitch (or its return).
+``SETTLE_DEG`` (capped at the hold's length when it never does; ``disturbed_turn_settle_s``
+and ``late_turn_settle_s`` on the disturbed plant and the slow link), and
+``brisk_turn_settle_s``, the same from the end of the brisk hand's 90° pitch (or its return).
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ from numpy.typing import NDArray
 from teleopd.config import EstimationConfig, MpcConfig, PlantConfig, RobotConfig
 from teleopd.control.airframe import Array
 from teleopd.control.allocation import PdController
-from teleopd.control.mpc import Mpc
+from teleopd.control.model import RobotModel
+from teleopd.control.mpc import Mpc, MpcResult
 from teleopd.control.nmpc_reference import ReferenceNmpc
 from teleopd.estimation import Estimator
 from teleopd.geometry import (
@@ -408,11 +410,13 @@ def brisk(flight: Flight, scenario: Scenario, prefix: str) -> dict[str, float]:
     return {f"{prefix}brisk_rmse_p_m": p, f"{prefix}brisk_rmse_att_deg": q}
 
 
-def run(quick: bool = False) -> dict[str, float]:
-    """Fly the scenario with every controller; the benchmark's figures (one JSON object)."""
+def our_mpc(mpc_config: MpcConfig, quick: bool = False) -> dict[str, float]:
+    """Our MPC's figures for one [mpc] setting: its step times and tracking on the nominal,
+    disturbed and slow-link plants, the brisk hand on the nominal and disturbed plants, and how
+    long each 90° turn takes to settle (``scripts/brisk_means.py`` compares settings by them)."""
     scenario = QUICK if quick else FULL
+    brisk_scenario = QUICK_BRISK if quick else BRISK
     robot = RobotConfig()
-    mpc_config = MpcConfig(time_budget_ms=1e9)  # a slow tick must not change the flight
 
     def ours(plant: PlantConfig, flown: Scenario = scenario) -> Flight:
         """Our MPC, fresh, on a plant with these options."""
@@ -421,21 +425,16 @@ def run(quick: bool = False) -> dict[str, float]:
     nominal = ours(NOMINAL)
     load = os.getloadavg()[0]  # over the last minute: while our step times were taken
     disturbed, late = ours(DISTURBED), ours(LATE)
-    baseline = fly(pd_controller(PdController(robot)), scenario, NOMINAL, robot)
-    nmpc = ReferenceNmpc(robot, mpc_config)
-    reference = fly(nmpc.step, scenario, NOMINAL, robot)
     times = nominal.step_ms
     late_figures = tracking(late, scenario)
     position_hold = scenario.holds()[:1]  # after the step
+    turns = scenario.turns()
     figures = {
         "p50_ms": float(np.percentile(times, 50)),
         "p99_ms": float(np.percentile(times, 99)),
         "max_ms": float(times.max()),
         "steps": float(len(times)),
         "over_budget_steps": float(np.sum(times > MpcConfig().time_budget_ms)),
-        "nmpc_p50_ms": float(np.percentile(reference.step_ms, 50)),
-        "nmpc_ratio": float(np.median(reference.step_ms) / np.median(times)),
-        "nmpc_failures": float(nmpc.failures),
         "steady_error_m": steady_error(nominal, position_hold),
         "disturbed_steady_error_m": steady_error(disturbed, position_hold),
         "command_latency_ms": COMMAND_LATENCY_S * 1e3,
@@ -448,13 +447,68 @@ def run(quick: bool = False) -> dict[str, float]:
         figures["turn_settle_error_m"] = steady_error(nominal, scenario.turn_holds())
         figures["disturbed_turn_settle_error_m"] = steady_error(disturbed, scenario.turn_holds())
     figures |= tracking(nominal, scenario)
-    figures |= tracking(reference, scenario, "nmpc_")
-    figures |= tracking(baseline, scenario, "pd_")
     figures |= tracking(disturbed, scenario, "disturbed_")
-    brisk_scenario = QUICK_BRISK if quick else BRISK
     brisk_nominal = ours(NOMINAL, brisk_scenario)
     figures |= brisk(brisk_nominal, brisk_scenario, "")
     figures |= brisk(ours(DISTURBED, brisk_scenario), brisk_scenario, "disturbed_")
-    figures["turn_settle_s"] = turn_settle(nominal, scenario.turns())
+    figures["turn_settle_s"] = turn_settle(nominal, turns)
+    figures["disturbed_turn_settle_s"] = turn_settle(disturbed, turns)
+    figures["late_turn_settle_s"] = turn_settle(late, turns)
     figures["brisk_turn_settle_s"] = turn_settle(brisk_nominal, brisk_scenario.turns())
     return figures
+
+
+def run(quick: bool = False) -> dict[str, float]:
+    """Fly the scenario with every controller; the benchmark's figures (one JSON object)."""
+    scenario = QUICK if quick else FULL
+    robot = RobotConfig()
+    mpc_config = MpcConfig(time_budget_ms=1e9)  # a slow tick must not change the flight
+    figures = our_mpc(mpc_config, quick)
+    baseline = fly(pd_controller(PdController(robot)), scenario, NOMINAL, robot)
+    nmpc = ReferenceNmpc(robot, mpc_config)
+    reference = fly(nmpc.step, scenario, NOMINAL, robot)
+    nmpc_p50_ms = float(np.percentile(reference.step_ms, 50))
+    figures |= {
+        "nmpc_p50_ms": nmpc_p50_ms,
+        "nmpc_ratio": nmpc_p50_ms / figures["p50_ms"],
+        "nmpc_failures": float(nmpc.failures),
+    }
+    figures |= tracking(reference, scenario, "nmpc_")
+    figures |= tracking(baseline, scenario, "pd_")
+    return figures
+
+
+@dataclass(frozen=True)
+class ModelFlight:
+    """The MPC flown on its own model (RK4 at 1 kHz, exact state, ticks at 100 Hz): each tick's
+    state after its 10 ms of flight, its command and its result."""
+
+    states: Array  # (ticks, 17)
+    commands: Array  # (ticks, 8)
+    results: list[MpcResult]
+
+
+def fly_model(
+    robot: RobotConfig,
+    cfg: MpcConfig,
+    target_p: Array,
+    target_q: Array,
+    seconds: float,
+    plant: RobotModel | None = None,
+    disturbance: Array | None = None,
+) -> ModelFlight:
+    """Start level at rest at the origin and fly toward the target for some seconds, on the
+    MPC's own model or on plant (another RobotModel), with a constant disturbance if given."""
+    mpc = Mpc(robot, cfg)
+    plant = plant if plant is not None else mpc.model
+    x = mpc.model.hover_state(np.zeros(3))
+    states, commands, results = [], [], []
+    for tick in range(round(seconds * 100)):
+        result = mpc.step(x, target_p, target_q, tick * 0.01)
+        u = np.concatenate((result.thrust, result.servo_cmd))
+        for _ in range(10):
+            x = plant.step(x, u, 1e-3, disturbance)
+        states.append(x)
+        commands.append(u)
+        results.append(result)
+    return ModelFlight(np.array(states), np.array(commands), results)
