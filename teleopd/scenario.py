@@ -262,16 +262,21 @@ class Scenario:
                 return start, start + segment.duration_s
         raise KeyError(name)
 
+    def gesture_at(self, t: float) -> str | None:
+        """The gesture shown at time t (None: none), without interpolating the poses: the
+        glove's 90 Hz stream needs only this."""
+        gesture = self.segment_at(t).gesture
+        return None if gesture == "none" else gesture
+
     def at(self, t: float) -> OperatorSample:
         """The operator's hand pose, shoulder position and gesture at time t."""
         shoulder = self._shoulder.at(t)
-        gesture = self.segment_at(t).gesture
         return OperatorSample(
             t=t,
             hand_p=shoulder + self._hand.at(t),
             hand_q=self._attitude.at(t),
             shoulder_p=shoulder,
-            gesture=None if gesture == "none" else gesture,
+            gesture=self.gesture_at(t),
         )
 
     def samples(self, rate_hz: float) -> Iterator[OperatorSample]:

@@ -173,6 +173,19 @@ def distance_to_polyline(xy: np.ndarray, points: list) -> float:
     return best
 
 
+def test_the_gesture_shown_is_each_segments_own() -> None:
+    """gesture_at (what the fake glove shows) names each segment's gesture, None for "none",
+    and agrees with the whole operator sample at every time of the session."""
+    scenario = load_scenario(PAPER)
+    start = 0.0
+    for segment in scenario.spec.segments:
+        expected = None if segment.gesture == "none" else segment.gesture
+        for t in np.linspace(start, start + segment.duration_s, 7, endpoint=False):
+            assert scenario.gesture_at(t) == expected == scenario.at(t).gesture
+        start += segment.duration_s
+    assert scenario.gesture_at(start + 10.0) == scenario.gesture_at(start - 1e-6)  # then held
+
+
 def test_paper_experiment() -> None:
     """Engage, Spherical to the valve round the ladder, Operation/Locking at the valve, Cartesian
     out through a right turn, exit; the robot follows with the first-order lag of eq. (1).

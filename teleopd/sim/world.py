@@ -282,7 +282,7 @@ class World:
 
     def _flexion(self, now: float) -> tuple[float, ...]:
         """The glove's flexion for the gesture the scenario shows at now."""
-        return flexion_showing(self.scenario.at(self.clock(now)).gesture, self.config.glove)
+        return flexion_showing(self.scenario.gesture_at(self.clock(now)), self.config.glove)
 
     def _on_actuators(self, thrust: Array, servo: Array, now: float) -> None:
         """A setpoint from teleopd: the plant flies it from now."""
