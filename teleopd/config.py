@@ -546,6 +546,17 @@ class MpcConfig(Section):
     """The QP sees the target attitude at most this far turned away (an attitude carrot), where
     the model linearized at the measured attitude still predicts the thrust's direction; pi:
     no cap."""
+    hold_thrust_floor_n: NonNegFloat = 0.0
+    """A rotor whose share of the hold allocation (the thrust and servo angle the QP weighs
+    against) falls below this gets the shortfall as upright force from the allocation's null
+    space, the rotors pushing against each other: at attitudes like the paper's twisted valve
+    its reference then turns through upright instead of through zero thrust (docs/brisk.md).
+    0: the least-squares allocation (the authors')."""
+    low_thrust_servo_pull: Annotated[float, Field(ge=1.0)] = 1.0
+    """For a rotor so lifted, the QP sees its reference servo angle this many times as far from
+    the measured angle, so that it turns the servo the way the reference goes rather than the
+    way its linearized attitude error points (which runs into the servo range's end). 1: as
+    far as it is."""
     feedforward: bool = True
     """Track the target's own velocity and body rate (filtered differences), not rest."""
     feedforward_time_constant_s: PositiveFloat = 0.1

@@ -13,6 +13,7 @@ from teleopd.control.allocation import (
     Allocator,
     PdController,
     attitude_error,
+    least_offset,
     wrench_matrix,
     yaw_only,
 )
@@ -22,7 +23,9 @@ from teleopd.geometry import (
     euler_to_quat,
     quat_error_angle,
     quat_from_axis_angle,
+    quat_mul,
     quat_to_euler,
+    quat_to_matrix,
 )
 from teleopd.sim.plant import Plant
 
@@ -217,3 +220,66 @@ def test_pd_turns_to_and_holds_ninety_degrees_pitch() -> None:
     assert attitude_error_deg[settled].max() < 5.0
     assert position_error.max() < 0.1
     assert position_error[settled].max() < 0.03
+
+
+PITCH_90 = quat_from_axis_angle((0.0, 1.0, 0.0), 0.5 * math.pi)
+
+
+def _valve_twist(allocator: Allocator, floor_n: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The hold allocation (thrusts, servos) of the paper's valve: pitched 90° and twisted
+    about body z from 0 to 60° in steps of 1°, weight only; with a floor, exact throughout."""
+    allocations = []
+    for degrees in range(61):
+        q = quat_mul(PITCH_90, quat_from_axis_angle((0.0, 0.0, 1.0), math.radians(degrees)))
+        force = quat_to_matrix(q).T @ np.array([0.0, 0.0, MG])
+        out = allocator.allocate(force, np.zeros(3), thrust_floor_n=floor_n)
+        if floor_n > 0.0:  # least squares asks for less than thrust_min at 45°: saturated
+            assert out.valid and not out.saturated
+            got = np.concatenate(AIRFRAME.wrench(out.thrust, out.servo))
+            np.testing.assert_allclose(got, np.r_[force, np.zeros(3)], atol=1e-9)  # exact
+        allocations.append((out.thrust, out.servo))
+    return allocations
+
+
+def test_a_thrust_floor_turns_the_valves_low_rotors_through_upright_instead_of_flipping() -> None:
+    """Least squares drives two rotors through zero thrust as the valve twists past 45° and
+    flips their servos by half a turn between two degrees of twist; with a 3 N floor the same
+    exact wrench keeps every rotor above 1.5 N and spreads that half turn, through upright,
+    over more than ten degrees of twist (no servo moves 18° per degree)."""
+    allocator = Allocator(AIRFRAME)
+
+    def thrusts_and_turns(floor_n: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        twist = _valve_twist(allocator, floor_n)
+        servos = np.array([servo for _, servo in twist])
+        turns = np.degrees(np.abs(np.diff(servos, axis=0)))
+        return np.array([thrust for thrust, _ in twist]), turns, servos
+
+    thrusts, turns, _ = thrusts_and_turns(0.0)
+    assert thrusts.min() < 1.0 and turns.max() > 90.0
+    thrusts, turns, servos = thrusts_and_turns(3.0)
+    assert thrusts.min() > 1.5 and turns.max() < 18.0
+    assert np.degrees(np.abs(servos[:, [1, 3]]).min(axis=0)).max() < 5.0  # through servo 0
+
+
+def test_a_thrust_floor_changes_nothing_while_every_rotor_is_above_it() -> None:
+    rng = np.random.default_rng(5)
+    allocator = Allocator(AIRFRAME)
+    for _ in range(100):
+        wanted = AIRFRAME.wrench(rng.uniform(6.0, 14.0, 4), rng.uniform(-1.5, 1.5, 4))
+        plain = allocator.allocate(*wanted)
+        floored = allocator.allocate(*wanted, thrust_floor_n=3.0)
+        if plain.thrust.min() >= 3.0:
+            np.testing.assert_array_equal(floored.thrust, plain.thrust)
+            np.testing.assert_array_equal(floored.servo, plain.servo)
+            assert floored.lifted == (False,) * 4
+
+
+def test_the_least_offset_meets_each_need_with_the_shortest_step() -> None:
+    rows = np.array([[1.0, 0.0], [0.0, 1.0]])
+    np.testing.assert_allclose(least_offset(rows[:1], np.array([2.0])), [2.0, 0.0])
+    np.testing.assert_allclose(least_offset(rows, np.array([2.0, 1.0])), [2.0, 1.0])
+    # One constraint met by the other's shortest step: that step alone.
+    np.testing.assert_allclose(least_offset(rows, np.array([2.0, -1.0])), [2.0, 0.0])
+    # Opposite rows cannot both be met: the least-squares compromise.
+    opposite = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    np.testing.assert_allclose(least_offset(opposite, np.array([1.0, 1.0])), [0.0, 0.0], atol=1e-12)

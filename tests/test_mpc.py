@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import osqp
@@ -14,7 +15,7 @@ from teleopd.control.allocation import PdController
 from teleopd.control.model import RobotModel, discretize
 from teleopd.control.mpc import TARGET_PERIOD_S, Mpc, MpcResult, TargetMotion
 from teleopd.control.qp import QpResult
-from teleopd.geometry import IDENTITY_Q, quat_error_angle, quat_from_axis_angle
+from teleopd.geometry import IDENTITY_Q, quat_error_angle, quat_from_axis_angle, quat_mul
 
 ROBOT = RobotConfig()
 # A generous budget keeps closed-loop runs deterministic on a busy machine; the budget itself
@@ -27,13 +28,14 @@ PITCH_90 = quat_from_axis_angle((0.0, 1.0, 0.0), 0.5 * math.pi)
 
 def fly(
     target_p: np.ndarray,
-    target_q: np.ndarray,
+    target_q: np.ndarray | Callable[[float], np.ndarray],
     seconds: float,
     plant: RobotModel | None = None,
     disturbance: np.ndarray | None = None,
     cfg: MpcConfig = CFG,
 ) -> ModelFlight:
-    """Start level at rest at the origin and fly toward the target for some seconds."""
+    """Start level at rest at the origin and fly toward the target (an attitude, or one for
+    each time) for some seconds."""
     return fly_model(ROBOT, cfg, target_p, target_q, seconds, plant, disturbance)
 
 
@@ -418,3 +420,25 @@ def test_the_float_written_reference_is_the_quaternion_algebra() -> None:
         )
         np.testing.assert_allclose(hold.thrust, alloc.thrust, rtol=0, atol=1e-9)
         np.testing.assert_allclose(hold.servo, alloc.servo, rtol=0, atol=1e-9)
+
+
+LIFTED = CFG.model_copy(update={"hold_thrust_floor_n": 3.0, "low_thrust_servo_pull": 40.0})
+
+
+def valve_twist(t: float) -> np.ndarray:
+    """The paper's valve: pitched 90°, then from 5 s twisted about body z by 60° over 3 s."""
+    twist = math.radians(60.0) * min(max((t - 5.0) / 3.0, 0.0), 1.0)
+    return quat_mul(PITCH_90, quat_from_axis_angle((0.0, 0.0, 1.0), twist))
+
+
+def test_lifted_low_rotors_carry_the_valve_twist_through_the_allocation_singularity() -> None:
+    """Twisting past 45° asks two rotors for zero thrust in the least-squares hold reference:
+    the MPC then stops about 15° short of the twist. With the thrust floor and the servo pull
+    the reference turns those rotors through upright and the robot follows the twist."""
+    errors = {}
+    for name, cfg in (("plain", CFG), ("lifted", LIFTED)):
+        flight = fly(np.zeros(3), valve_twist, 12.0, cfg=cfg)
+        errors[name] = angles_deg(flight, valve_twist(12.0))
+        assert np.abs(flight.states[500:, :3]).max() < 0.1  # holds its place while turning
+    assert errors["plain"][-100:].min() > 10.0
+    assert errors["lifted"][-1] < 2.0

@@ -492,19 +492,21 @@ def fly_model(
     robot: RobotConfig,
     cfg: MpcConfig,
     target_p: Array,
-    target_q: Array,
+    target_q: Array | Callable[[float], Array],
     seconds: float,
     plant: RobotModel | None = None,
     disturbance: Array | None = None,
 ) -> ModelFlight:
     """Start level at rest at the origin and fly toward the target for some seconds, on the
-    MPC's own model or on plant (another RobotModel), with a constant disturbance if given."""
+    MPC's own model or on plant (another RobotModel), with a constant disturbance if given;
+    target_q may be a function of time (s)."""
     mpc = Mpc(robot, cfg)
     plant = plant if plant is not None else mpc.model
     x = mpc.model.hover_state(np.zeros(3))
+    attitude = target_q if callable(target_q) else lambda t: target_q
     states, commands, results = [], [], []
     for tick in range(round(seconds * 100)):
-        result = mpc.step(x, target_p, target_q, tick * 0.01)
+        result = mpc.step(x, target_p, attitude(tick * 0.01), tick * 0.01)
         u = np.concatenate((result.thrust, result.servo_cmd))
         for _ in range(10):
             x = plant.step(x, u, 1e-3, disturbance)

@@ -15,6 +15,7 @@ rotors by their time constants along that rotation, which keeps a 90° pitch-up 
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -57,6 +58,7 @@ class Allocation:
     servo: Array  # (4,) rad, within [servo_min, servo_max]
     valid: bool  # False: the wanted wrench was not finite, the output is a level hover
     saturated: bool  # True: a thrust or servo limit was hit, the wrench is not met exactly
+    lifted: tuple[bool, ...] = (False,) * 4  # rotors given upright force to stay off the floor
 
 
 class Allocator:
@@ -71,16 +73,27 @@ class Allocator:
         self._forces = np.empty(8)
         self._tangential, self._vertical = self._forces[:4], self._forces[4:]
         self._pinv_force = self._pinv[:, :3]
+        # The null space: rotor forces that add up to no wrench (the rotors pushing against each
+        # other); its vertical rows say how much upright force each rotor gets per unit offset.
+        self._null = np.linalg.svd(self.matrix)[2][6:].T  # (8, 2)
+        self._null_upright = self._null[4:]  # (4, 2)
         self._rates = np.empty(8)
         self._hover_thrust = np.full(4, airframe.mass * airframe.gravity / 4.0)
         np.clip(self._hover_thrust, airframe.thrust_min, airframe.thrust_max, self._hover_thrust)
 
-    def allocate(self, force: Array, torque: Array, force_rate: Array | None = None) -> Allocation:
+    def allocate(
+        self,
+        force: Array,
+        torque: Array,
+        force_rate: Array | None = None,
+        thrust_floor_n: float = 0.0,
+    ) -> Allocation:
         """Thrusts and servo angles producing body force (3,) N and torque (3,) N m, clipped.
 
         With force_rate (3,) N/s, the body-frame rate of change of the wanted force, the commands
         lead by the rotor and servo time constants (``u + tau u'``), so the lagging actuators
-        reach the setpoints that the turning body is about to need.
+        reach the setpoints that the turning body is about to need. With thrust_floor_n, a rotor
+        whose least-squares thrust falls below it gets the shortfall as upright force (``_lift``).
         """
         af = self.airframe
         # The 4-vector arithmetic in Python floats, numpy's calls costing more than their work
@@ -89,6 +102,7 @@ class Allocator:
             return Allocation(self._hover_thrust.copy(), np.zeros(4), valid=False, saturated=False)
         self._wrench[:3], self._wrench[3:] = force, torque
         np.matmul(self._pinv, self._wrench, out=self._forces)
+        lifted = self._lift(thrust_floor_n) if thrust_floor_n > 0.0 else (False,) * 4
         tangential, vertical = self._tangential, self._vertical
         raw_thrust = np.hypot(tangential, vertical).tolist()
         raw_servo = np.arctan2(tangential, vertical).tolist()
@@ -103,7 +117,43 @@ class Allocator:
         thrust = clip_floats(raw_thrust, af.thrust_min, af.thrust_max)
         servo = clip_floats(raw_servo, af.servo_min, af.servo_max)
         saturated = thrust != raw_thrust or servo != raw_servo
-        return Allocation(np.array(thrust), np.array(servo), valid=True, saturated=saturated)
+        return Allocation(np.array(thrust), np.array(servo), True, saturated, lifted)
+
+    def _lift(self, floor_n: float) -> tuple[bool, ...]:
+        """Add to the least-squares rotor forces the smallest null-space offset that gives each
+        rotor below floor_n its shortfall as upright force; which rotors were short.
+
+        The least-squares forces of some attitudes (a 90° pitch twisted 45° about the fork: the
+        paper's valve) pass two rotors through zero and then reverse them, so their servos would
+        have to flip by half a turn. Lifted, those rotors turn through upright instead, keeping
+        thrust the MPC can steer with (docs/brisk.md). Where no rotor is short, nothing changes.
+        """
+        forces = self._forces.tolist()
+        short = [floor_n - math.hypot(forces[i], forces[4 + i]) for i in range(4)]
+        rows = [i for i in range(4) if short[i] > 0.0]
+        if not rows:
+            return (False,) * 4
+        upright, need = self._null_upright[rows], np.array([short[i] for i in rows])
+        self._forces += self._null @ least_offset(upright, need)
+        return tuple(s > 0.0 for s in short)
+
+
+def least_offset(rows: Array, need: Array) -> Array:
+    """The shortest c (2,) with rows @ c >= need for each row (k, 2), or, if no c meets them
+    all, the least-squares one.
+
+    The shortest c meets some of the constraints with equality: one (c along that row) or two
+    (a 2×2 solve); of those candidates, the shortest that meets every constraint.
+    """
+    candidates = [row * (n / (row @ row)) for row, n in zip(rows, need, strict=True) if row @ row]
+    for i, j in itertools.combinations(range(len(rows)), 2):
+        pair = rows[[i, j]]
+        if abs(np.linalg.det(pair)) > 1e-12:
+            candidates.append(np.linalg.solve(pair, need[[i, j]]))
+    feasible = [c for c in candidates if np.all(rows @ c >= need - 1e-9)]
+    if feasible:
+        return min(feasible, key=lambda c: float(c @ c))
+    return np.asarray(np.linalg.lstsq(rows, need, rcond=None)[0], dtype=float)
 
 
 def attitude_error(q: Array, target_q: Array) -> Array:

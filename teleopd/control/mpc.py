@@ -353,21 +353,25 @@ def attitude_carrot(ex: float, ey: float, ez: float, most: float) -> tuple[float
     return ex * scale, ey * scale, ez * scale
 
 
-def hold_input(model: RobotModel, allocator: Allocator, q: Array, dist: Array) -> Allocation:
+def hold_input(
+    model: RobotModel, allocator: Allocator, q: Array, dist: Array, thrust_floor_n: float = 0.0
+) -> Allocation:
     """Static allocation of the wrench that holds attitude q still against gravity and d̂.
 
     Thrust and servo angle are weighed against it (the authors weigh them against an
     allocated reference too), which settles the allocation's two-dimensional null space
     instead of letting it drift. At rest at the target it is an exact equilibrium of the
     model, so the weights leave no offset; taking the current attitude, not the target's,
-    keeps a large turn from pulling the servos ahead of the body.
+    keeps a large turn from pulling the servos ahead of the body. thrust_floor_n lifts rotors
+    that would fall below it (``Allocator.allocate``).
     """
     # The wrench on Python floats, not numpy calls on 3-vectors (docs/performance.md#mpc).
     d0, d1, d2, d3, d4, d5 = dist.tolist()
     w, x, y, z = q.tolist()
     mass, (i0, i1, i2) = model.mass, model.inertia.tolist()
     force = rotate_f((w, -x, -y, -z), (-mass * d0, -mass * d1, mass * (model.gravity - d2)))
-    return allocator.allocate(np.array(force), np.array([-i0 * d3, -i1 * d4, -i2 * d5]))
+    torque = np.array([-i0 * d3, -i1 * d4, -i2 * d5])
+    return allocator.allocate(np.array(force), torque, thrust_floor_n=thrust_floor_n)
 
 
 class Mpc:
@@ -704,8 +708,10 @@ class Mpc:
         rates = x_bar[_VW].reshape(2, 3)
         self._u_soft[:, :, 0] = self._limits - rates
         self._l_soft[:, :, 1] = -self._limits - rates
-        hold = hold_input(self.model, self._pd.allocator, x_bar[Q], self._dist)
-        self._reference(x_bar, target_p, target_q, hold.servo)
+        hold = hold_input(
+            self.model, self._pd.allocator, x_bar[Q], self._dist, self.cfg.hold_thrust_floor_n
+        )
+        self._reference(x_bar, target_p, target_q, self._servo_reference(x_bar, hold))
         np.multiply(self._stage_t, self._ref_rate, out=self._q_z)
         self._q_z += self._ref
         self._q_z *= -self._wz
@@ -717,6 +723,19 @@ class Mpc:
         self._q_w[:, :4] = self.cfg.w_thrust * (u_bar[THRUST] - hold.thrust)
         self._x_bar[:] = x_bar
         return refresh
+
+    def _servo_reference(self, x_bar: Array, hold: Allocation) -> Array:
+        """The servo angles the stages are weighed against: the hold's, a lifted rotor's seen
+        low_thrust_servo_pull times as far from its measured angle (the way the reference turns
+        it, within the servo range: never wrapped)."""
+        if not any(hold.lifted):
+            return hold.servo
+        servo, pull = hold.servo.copy(), self.cfg.low_thrust_servo_pull
+        measured = x_bar[S]
+        for i, lifted in enumerate(hold.lifted):
+            if lifted:
+                servo[i] = measured[i] + pull * (servo[i] - measured[i])
+        return servo
 
     def _reference(self, x_bar: Array, target_p: Array, target_q: Array, servo: Array) -> None:
         """Write the stages' reference z at t = 0 (self._ref) and its rate over the horizon
