@@ -46,6 +46,7 @@ def test_matrix_maps_split_forces_to_the_airframe_wrench() -> None:
 
 
 def test_feasible_wrenches_round_trip_through_the_airframe() -> None:
+    """And a thrust floor below every rotor's thrust changes nothing, to the bit."""
     rng = np.random.default_rng(2)
     allocator = Allocator(AIRFRAME)
     for _ in range(200):
@@ -54,6 +55,10 @@ def test_feasible_wrenches_round_trip_through_the_airframe() -> None:
         assert out.valid and not out.saturated
         got = AIRFRAME.wrench(out.thrust, out.servo)
         np.testing.assert_allclose(np.concatenate(got), np.concatenate(wanted), atol=1e-9)
+        floored = allocator.allocate(*wanted, thrust_floor_n=float(out.thrust.min()) - 1e-9)
+        np.testing.assert_array_equal(floored.thrust, out.thrust)
+        np.testing.assert_array_equal(floored.servo, out.servo)
+        assert floored.lifted == (False,) * 4
 
 
 def test_hover_is_a_quarter_of_the_weight_each_with_no_tilt() -> None:
@@ -259,19 +264,6 @@ def test_a_thrust_floor_turns_the_valves_low_rotors_through_upright_instead_of_f
     thrusts, turns, servos = thrusts_and_turns(3.0)
     assert thrusts.min() > 1.5 and turns.max() < 18.0
     assert np.degrees(np.abs(servos[:, [1, 3]]).min(axis=0)).max() < 5.0  # through servo 0
-
-
-def test_a_thrust_floor_changes_nothing_while_every_rotor_is_above_it() -> None:
-    rng = np.random.default_rng(5)
-    allocator = Allocator(AIRFRAME)
-    for _ in range(100):
-        wanted = AIRFRAME.wrench(rng.uniform(6.0, 14.0, 4), rng.uniform(-1.5, 1.5, 4))
-        plain = allocator.allocate(*wanted)
-        floored = allocator.allocate(*wanted, thrust_floor_n=3.0)
-        if plain.thrust.min() >= 3.0:
-            np.testing.assert_array_equal(floored.thrust, plain.thrust)
-            np.testing.assert_array_equal(floored.servo, plain.servo)
-            assert floored.lifted == (False,) * 4
 
 
 def test_the_least_offset_meets_each_need_with_the_shortest_step() -> None:
