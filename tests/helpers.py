@@ -32,15 +32,19 @@ def load_script(name: str) -> ModuleType:
 
 
 def ticks_on_their_prepared_time(records: Iterable[Mapping[str, Any]]) -> tuple[int, int]:
-    """Of a flight log's control ticks that came after a preparation: how many ran within
-    PREPARED_WITHIN_S of the time it was made for (only those can use it), and how many there
-    were."""
+    """Of a flight log's control ticks that came after a preparation and fly a target pose:
+    how many ran within PREPARED_WITHIN_S of the time it was made for (only those can use it;
+    a mode that sets no target attitude flies the estimate's, which a preparation cannot
+    know), and how many there were."""
     on_time = after_one = 0
     prepared_for: float | None = None
+    posed = False  # the last mode tick set a target position and attitude
     for record in records:
-        if record["kind"] == "prepare":
+        if record["kind"] == "tick":
+            posed = record["target_p"] is not None and record["target_q"] is not None
+        elif record["kind"] == "prepare":
             prepared_for = record["at"]
-        elif record["kind"] == "control" and prepared_for is not None:
+        elif record["kind"] == "control" and prepared_for is not None and posed:
             after_one += 1
             on_time += abs(record["now"] - prepared_for) <= PREPARED_WITHIN_S
     return on_time, after_one
