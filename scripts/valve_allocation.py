@@ -4,13 +4,13 @@ the best the allocation's null space offers.
 Usage: python scripts/valve_allocation.py LOG [--from S] [--to S] [--every S]
 
 For each Operation target in the flight log between --from and --to (seconds since the log's
-first record), prints what ``teleopd.control.mpc.hold_input`` allocates to hold that attitude
+first input), prints what ``teleopd.control.mpc.hold_input`` allocates to hold that attitude
 still (the pseudo-inverse's minimum-norm rotor forces: thrusts and servo angles), and the
 largest smallest-rotor thrust any exact allocation reaches within thrust_max, found by a grid
 over the wrench matrix's two-dimensional null space (internal forces). Where the first falls
 toward thrust_min and its servos turn by half a turn while the second stays high, the
 hold reference passes a singularity of its own choice, not one of the airframe. docs/brisk.md
-("The valve turn") reads the paper session's valve twist so:
+(its third look at the valve) reads the paper session's valve twist so:
 
     teleopd sim --lockstep --scenario paper_experiment --out runs/paper
     python scripts/valve_allocation.py runs/paper/*/flights/*.msgpack --from 51 --to 56
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from teleopd.control.allocation import PdController, wrench_matrix
+from teleopd.control.allocation import PdController, null_space
 from teleopd.control.model import RobotModel
 from teleopd.control.mpc import hold_input
 from teleopd.geometry import quat_to_matrix
@@ -62,9 +62,8 @@ def main() -> None:
     model = RobotModel(robot)
     allocator = PdController(robot).allocator
     airframe = allocator.airframe
-    matrix = wrench_matrix(airframe)
-    pinv = np.linalg.pinv(matrix)
-    null = np.linalg.svd(matrix)[2][6:].T  # (8, 2)
+    pinv = np.linalg.pinv(allocator.matrix)
+    null = null_space(allocator.matrix)
     weight = np.array([0.0, 0.0, model.mass * model.gravity])
     first = next(record["now"] for record in session.records if "now" in record)
     shown = -math.inf

@@ -50,6 +50,13 @@ def wrench_matrix(airframe: Airframe) -> Array:
     return np.concatenate((directions.T, torques.T))
 
 
+def null_space(matrix: Array) -> Array:
+    """An orthonormal basis (8, 2) of the split forces that add up to no wrench: the rotors
+    pushing against each other."""
+    basis: Array = np.linalg.svd(matrix)[2][6:].T
+    return basis
+
+
 @dataclass(frozen=True)
 class Allocation:
     """Actuator setpoints for one wrench, with whether the wrench was usable and reachable."""
@@ -73,10 +80,8 @@ class Allocator:
         self._forces = np.empty(8)
         self._tangential, self._vertical = self._forces[:4], self._forces[4:]
         self._pinv_force = self._pinv[:, :3]
-        # The null space: rotor forces that add up to no wrench (the rotors pushing against each
-        # other); its vertical rows say how much upright force each rotor gets per unit offset.
-        self._null = np.linalg.svd(self.matrix)[2][6:].T  # (8, 2)
-        self._null_upright = self._null[4:]  # (4, 2)
+        self._null = null_space(self.matrix)
+        self._null_upright = self._null[4:]  # (4, 2): upright force per rotor per unit offset
         self._rates = np.empty(8)
         self._hover_thrust = np.full(4, airframe.mass * airframe.gravity / 4.0)
         np.clip(self._hover_thrust, airframe.thrust_min, airframe.thrust_max, self._hover_thrust)
