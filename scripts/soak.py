@@ -10,12 +10,20 @@ idle. Reported at the end (and written to the run folder as soak.json):
 - every fault raised, with how often and when first and last (from telemetry), and every
   warning or error line of the daemon's log.
 
-Exit 1 if the daemon died, the modes were not as expected (a failsafe, say), more control ticks
-were missed than the goal allows, or memory grew by more than ``--max-growth-mb``. The goal is
-99.9 % of ticks on time over 10 minutes, so the budget is 0.1 % of the run's ticks, and at
-least the 60 of a 10-minute run: a shorter run with more misses than that fails every 10
-minutes that contain it, one with fewer fails none by itself. (A 2-minute CI soak would
-otherwise fail on one 150 ms stall of the whole VM, which this machine has, 15 ticks.)
+Exit 1 if the daemon died, the modes were not as expected (a failsafe, say), the daemon missed
+more control ticks by itself than the goal allows, or memory grew by more than
+``--max-growth-mb``. The goal is 99.9 % of ticks on time over 10 minutes, so the budget is
+0.1 % of the run's ticks, and at least the 60 of a 10-minute run: a shorter run with more
+misses than that fails every 10 minutes that contain it, one with fewer fails none by itself.
+
+Missed by itself: beside the daemon runs ``scripts/host_stalls.py``, a real-time sleeper that
+only the kernel or the hypervisor can hold up. A missed deadline d (the daemon's stats list
+when each was) is the host's if that sleeper was stalled at some time in [d, d + one period):
+the virtual machine itself did not run then. The report gives the missed
+ticks, the host's share, the rest (the budget's), and the host's stalls and steal time. Where
+the sleeper cannot run real-time (not root) or the log is unreadable, nothing is the host's.
+(On the project's VM, CI soaks missed 1 to 290 ticks on the same code, the high counts with
+the daemon's compute p99 four times its usual: docs/performance.md#soak.)
 Faults that do not change the mode (mpc_overrun: one tick flown by the fallback;
 blind_level_hover: a tick without a fresh estimate) are reported, not failed: on a loaded
 machine they happen.
@@ -27,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import bisect
 import contextlib
 import json
 import math
@@ -100,6 +109,22 @@ GOAL_WINDOW_TICKS = 10 * 60 * 100
 """... over 10 minutes at 100 Hz."""
 
 
+HOST_STALLS = Path(__file__).with_name("host_stalls.py")
+
+
+def host_share(deadlines: list[float], stalls: list[list[float]], period_s: float) -> int:
+    """How many missed deadlines d had a host stall (scheduled, woke) overlapping [d, d + period).
+
+    The stalls are disjoint and in order, so the last one scheduled before d + period is the
+    only one that can still be running at d."""
+    starts = [s for s, _ in stalls]
+    host = 0
+    for d in deadlines:
+        i = bisect.bisect_left(starts, d + period_s) - 1
+        host += i >= 0 and stalls[i][1] > d
+    return host
+
+
 def rss_mb(pid: int) -> float:
     """Resident memory of a process, in MiB."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -130,6 +155,13 @@ async def soak(folder: Path, minutes: float, sample_s: float, echo: Any = print)
     scenario = load_scenario(path)
     duration = cycles * CYCLE_S + 1.0
     samples: list[dict[str, float]] = []
+    probe = await asyncio.create_subprocess_exec(
+        sys.executable,
+        str(HOST_STALLS),
+        "--seconds",
+        str(duration + 60.0),
+        stdout=asyncio.subprocess.PIPE,
+    )
     async with sim_session(
         loopback_config(),
         scenario,
@@ -156,7 +188,13 @@ async def soak(folder: Path, minutes: float, sample_s: float, echo: Any = print)
             echo(f"[{t:7.1f} s] mode {mode:<10} daemon rss {samples[-1]['rss_mb']:.1f} MiB")
         died = process.returncode
         telemetry = session.telemetry
+    probe.terminate()
+    host = json.loads((await probe.communicate())[0] or b"{}")
     stats = json.loads((folder / "daemon-stats.json").read_text()) if died is None else {}
+    host_missed = 0
+    if host.get("realtime") and stats.get("control_ticks"):
+        period = stats["seconds"] / (stats["control_ticks"] + stats["missed_ticks"])
+        host_missed = host_share(stats["missed_deadlines_s"], host["stalls"], period)
     log = (folder / "daemon.log").read_text().splitlines()
     modes = mode_sequence(telemetry.statuses)
     expected = scenario.expected_modes()
@@ -170,6 +208,9 @@ async def soak(folder: Path, minutes: float, sample_s: float, echo: Any = print)
         "modes_as_expected": modes == expected,
         "mode_changes": len(modes),
         "missed_ticks": stats.get("missed_ticks"),
+        "missed_ticks_host": host_missed,
+        "host": {k: v for k, v in host.items() if k != "stalls"}
+        | {"stalls": len(host.get("stalls", []))},
         "control_ticks": stats.get("control_ticks"),
         "setpoint_hz": round(stats.get("setpoint_hz", 0.0), 2),
         "cpu_percent": round(stats.get("cpu_percent", 0.0), 1),
@@ -198,8 +239,11 @@ def verdict(report: dict[str, Any], max_growth_mb: float) -> list[str]:
         problems.append("modes not as expected")
     ticks = report["control_ticks"] or 0
     budget = MISSED_TICKS_ALLOWED * max(ticks, GOAL_WINDOW_TICKS)
-    if report["missed_ticks"] is None or report["missed_ticks"] > budget:
-        problems.append(f"missed ticks {report['missed_ticks']} of {ticks} (budget {budget:.0f})")
+    missed, host = report["missed_ticks"], report["missed_ticks_host"]
+    if missed is None or missed - host > budget:
+        problems.append(
+            f"missed ticks {missed} of {ticks}, {host} of them the host's (budget {budget:.0f})"
+        )
     growth = report["rss_mb"]["end"] - report["rss_mb"]["start"]
     if growth > max_growth_mb:
         problems.append(f"memory grew {growth:.1f} MiB")

@@ -134,7 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--stats-json",
         type=Path,
         metavar="FILE",
-        help="on exit, write latency, jitter, missed ticks, CPU and memory as JSON here",
+        help="on exit, write latency, jitter, missed ticks (and when each was, "
+        "missed_deadlines_s on time.monotonic()), CPU and memory as JSON here",
     )
     run.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     run.set_defaults(func=_run)

@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from protocol.handengine import Flexion
 from protocol.mavlink import (
@@ -93,9 +94,16 @@ class _Samples:
         self._values[self._count % self._values.size] = value
         self._count += 1
 
+    def kept(self) -> NDArray[np.float64]:
+        """The samples kept, oldest first."""
+        size = self._values.size
+        if self._count <= size:
+            return self._values[: self._count]
+        return np.roll(self._values, -(self._count % size))
+
     def percentiles_ms(self, prefix: str) -> dict[str, float]:
         """p50, p99 and max in milliseconds (nan-free: empty gives zeros)."""
-        values = self._values[: min(self._count, self._values.size)]
+        values = self.kept()
         if values.size == 0:
             return {f"{prefix}_p50_ms": 0.0, f"{prefix}_p99_ms": 0.0, f"{prefix}_max_ms": 0.0}
         p50, p99 = np.percentile(values, [50, 99]) * 1e3
@@ -123,6 +131,9 @@ class DaemonStats:
     setpoints: int = 0
     prepared: int = 0  # setpoints whose MPC problem was built before the tick
     control_ticks: int = 0
+    missed_deadlines: _Samples = field(default_factory=_Samples)
+    """When the newest missed control deadlines were (time.monotonic()): to tell the host's
+    stalls from the loop's own (scripts/soak.py)."""
     started: float = field(default_factory=time.monotonic)
     cpu_started: float = field(default_factory=time.process_time)
     rss_start_mb: float = 0.0
@@ -327,6 +338,10 @@ class Daemon:
         the timer for the next tick and that tick's preparation; the systemd watchdog."""
         self.stats.control_ticks += 1
         self.stats.jitter.add(abs(now - tick.scheduled))
+        if tick.missed and self.schedule is not None:
+            period = self.schedule.period_s
+            for k in range(tick.missed, 0, -1):
+                self.stats.missed_deadlines.add(tick.scheduled - k * period)
         if self._output is not None:
             self._output.poll(now)  # its own link's input, taken before the setpoint uses it
         setpoint = self.pilot.control_tick(now)
@@ -550,5 +565,6 @@ async def run_daemon(config: Config, stats_file: Path | None = None) -> int:
             summary.update(daemon.recorder.stats.summary())
         log.info("stopped: %s", json.dumps(summary, sort_keys=True))
         if stats_file is not None:
-            stats_file.write_text(json.dumps(summary, sort_keys=True) + "\n")
+            stats = {**summary, "missed_deadlines_s": daemon.stats.missed_deadlines.kept().tolist()}
+            stats_file.write_text(json.dumps(stats, sort_keys=True) + "\n")
     return 0

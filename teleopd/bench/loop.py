@@ -39,6 +39,7 @@ def run(
             )
         )
         stats: dict[str, float | str] = json.loads((folder / "daemon-stats.json").read_text())
+    del stats["missed_deadlines_s"]  # the times are for the soak; missed_ticks counts them
     stats["mocap_rate_hz"] = mocap_rate_hz
     stats["scenario"] = scenario
     stats["modes"] = " -> ".join(summary["modes"])  # type: ignore[arg-type]
