@@ -14,7 +14,8 @@ tick interval changes by at most that) that brings that lead to ``timeout_s``.
 The frame rate comes from Motive's own frame stamps when the frames carry them: the camera's
 period, untouched by when the frames were read, so the lock starts after a few frames. The
 arrivals measure it too, more slowly, and overrule stamps that disagree with them (a server
-whose stamps are not seconds); frames without stamps use the arrivals alone.
+whose stamps are not seconds: at once if by more than a factor of two, else once the ring of
+arrivals is full); frames without stamps use the arrivals alone.
 
 Below the minimum rate (or before a rate is measured) there is no lock: the tick runs on its
 own deadlines at ``min_rate_hz``. ``teleopd.schedule`` uses this to say when each tick runs.
@@ -45,8 +46,13 @@ STAMPED_FIRST_ESTIMATE = 8
 """With frame stamps, the first rate estimate once this many robot frames have come: the median
 of their seven periods outvotes a glitch in up to three."""
 STAMP_AGREEMENT = 0.1
-"""Stamps whose rate is off the arrivals' by more than this fraction are not trusted (beyond
-any drift of Motive's clock or read-out under load: a unit or clock error)."""
+"""Stamps whose rate is off a full ring of arrivals' by more than this fraction are not trusted
+(beyond any drift of Motive's clock or read-out under load: a unit or clock error)."""
+STAMP_UNIT_ERROR = 2.0
+"""Stamps whose period is off the arrivals' by more than this factor are a unit error (seconds
+read as milliseconds, or frozen stamps), overruled before the ring is full. Short of it, only a
+full ring's arrivals overrule them: over fewer frames, one read burst moves the median (a
+250 ms stall in the first half second read a 120 Hz stream as 85 or 203 Hz)."""
 LOOP_GAIN = 0.25
 """Fraction of the measured phase error corrected per tick (averages arrival noise over ~4)."""
 
@@ -116,7 +122,7 @@ class PhaseLock:
         interval = _stamped_interval(self._stamps[order], numbers)
         if kept > 2 * ESTIMATE_EVERY:
             arrived = _arrival_interval(self._arrivals[order], numbers)
-            if interval is None or not _agree(interval, arrived):
+            if interval is None or not _agree(interval, arrived, kept == FRAMES_KEPT):
                 interval = arrived
         if interval is None or interval <= 0.0:
             return False  # all read at one instant: no rate to tell
@@ -176,6 +182,9 @@ def _arrival_interval(arrivals: np.ndarray, numbers: np.ndarray) -> float:
     return float(np.median(spans / (numbers[apart:] - numbers[:-apart])))
 
 
-def _agree(stamped: float, arrived: float) -> bool:
-    """The stamps' period is within STAMP_AGREEMENT of the arrivals'."""
-    return abs(stamped - arrived) <= STAMP_AGREEMENT * abs(arrived)
+def _agree(stamped: float, arrived: float, full_ring: bool) -> bool:
+    """The stamps' period stands against the arrivals': within STAMP_AGREEMENT of a full ring's,
+    within a factor STAMP_UNIT_ERROR of a partial ring's."""
+    if full_ring:
+        return abs(stamped - arrived) <= STAMP_AGREEMENT * abs(arrived)
+    return arrived / STAMP_UNIT_ERROR <= stamped <= arrived * STAMP_UNIT_ERROR

@@ -21,8 +21,8 @@ from tests.helpers import load_script, quiet
 SOAK = load_script("soak")
 PERIOD_S = 1.0 / 120.0
 FREEZE_S = 0.25
-SETTLE_S = 3.0
-"""World seconds flown before each freeze, and after the last."""
+SETTLE_S = 1.0
+"""World seconds flown before each freeze, and after the last: ticks served in between."""
 
 
 @pytest.mark.flight
@@ -53,8 +53,6 @@ def test_a_frozen_host_is_told_from_a_held_up_daemon(tmp_path: Path) -> None:
             assert probe.stderr is not None
             await asyncio.wait_for(probe.stderr.readline(), 10.0)  # it is probing
             for frozen in ((daemon, probe.pid), (daemon,)):
-                # Steady first: a stall while the lock's rate is measured over few frames
-                # moves it for a while (the lock's own matter, not this test's).
                 await world.until(world.clock(time.monotonic()) + SETTLE_S)
                 loop = asyncio.get_running_loop()
                 start = loop.time()

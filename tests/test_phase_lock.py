@@ -216,3 +216,21 @@ def test_stamps_within_the_arrivals_agreement_are_what_the_rate_is_read_from() -
     for k in range(2 * ESTIMATE_EVERY + 1):
         lock.on_frame(k / 196.0, k, k / 200.0)
     assert lock.mocap_rate_hz == pytest.approx(200.0)
+
+
+@pytest.mark.parametrize("stalled_after", [10, 40, 70, 200])
+def test_a_read_stall_in_the_first_second_leaves_the_stamped_rate(stalled_after: int) -> None:
+    """A 120 Hz stamped stream whose reader stalls for 250 ms after stalled_after frames, then
+    reads the 30 queued frames at once: every estimate stays 120 Hz (over the partial ring of
+    the first two seconds, the arrivals' median read it as 85 or 203 Hz and overruled the
+    stamps)."""
+    lock = PhaseLock(MIN_RATE_HZ, TIMEOUT_S, STEP_S)
+    period, queued = 1.0 / 120.0, 30
+    rates = []
+    for k in range(1, 600):
+        arrival = k * period + 0.0005
+        if stalled_after < k <= stalled_after + queued:  # read at the stall's end, one by one
+            arrival = (stalled_after + queued) * period + 0.001 + 2e-5 * (k - stalled_after)
+        lock.on_frame(arrival, k, k * period)
+        rates.append(lock.mocap_rate_hz)
+    assert all(rate == pytest.approx(120.0, rel=0.02) for rate in rates[STAMPED_FIRST_ESTIMATE:])
