@@ -58,7 +58,12 @@ def _summary(seed: int, **changes: Any) -> dict[str, Any]:
         "seconds": 10.0,
         "mocap_rate_hz": draw.mocap_rate_hz,
         "plant": draw.plant.model_dump(mode="json"),
-        "docking": {"docked": True, "closest_m": 0.001 * (seed + 1), "angle_at_closest_deg": 3.0},
+        "docking": {
+            "docked": True,
+            "closest_m": 0.001 * (seed + 1),
+            "angle_at_closest_deg": 3.0,
+            "held_s": 0.1 * (seed + 1),
+        },
         "rmse": [
             {
                 "mode": "operation",
@@ -96,6 +101,8 @@ def test_report_counts_rates_and_worst_runs() -> None:
     # Attitude: largest axis 2 (seed + 1) deg, sorted 2, 4, ..., 12, 16: p95 at rank 5.7.
     assert out["rmse_op_att_deg_p95"] == pytest.approx(12.0 + 0.7 * (16.0 - 12.0))
     assert out["rmse_cart_p_m_p50"] is None  # no run flew Cartesian
+    # The fork held 0.1 (seed + 1) s in the runs that flew; seed 2's summary has no hold time.
+    assert out["dock_held_s_p50"] == pytest.approx(0.45) and out["dock_held_s_min"] == 0.1
     assert out["flown_s"] == 70.0 and out["realtime_factor"] == 3.5
     worst = [row["seed"] for row in out["worst"]]
     assert worst[:3] == [6, 5, 2]  # did not fly, runaway, not docked

@@ -3,16 +3,26 @@ summary says about the world it flew (the seed's drawn plant, faults, the geofen
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from protocol.telemetry import Status
 from teleopd.config import Config, WorldConfig
+from teleopd.scenario import Valve
 from teleopd.sim.loopback import scenario
 from teleopd.sim.randomization import draw_world
 from teleopd.sim.runner import TelemetryLog, summarize
-from teleopd.sim.summary import failsafes, faults_raised, left_box, mode_sequence, ridden_through
+from teleopd.sim.summary import (
+    docking,
+    failsafes,
+    faults_raised,
+    left_box,
+    mode_sequence,
+    ridden_through,
+)
 from teleopd.sim.world import World
 from tests.helpers import quiet
 
@@ -89,3 +99,22 @@ def test_the_summary_carries_the_seed_the_drawn_plant_and_the_geofence() -> None
     assert summary["faults"] == ["robot_outside_geofence"]
     assert summary["left_geofence"] is True
     assert summary["failsafes"] == 0
+
+
+def test_docking_says_how_long_the_fork_stayed_in_the_hub() -> None:
+    """A level fork (tool 0.2 m up, valve axis z) sweeping through the hub at 0.1 m/s is within
+    the 30 mm tolerance for 0.6 s (30 mm each side); one that stops in the hub holds it to the
+    end; one tilted past 45 degrees never docks."""
+    valve = Valve(position_m=(0.0, 0.0, 1.2), axis=(0.0, 0.0, 1.0), tolerance_m=0.03)
+    tool = np.array([0.0, 0.0, 0.2])
+    t = np.arange(0.0, 2.0, 0.01)
+    level = np.tile([1.0, 0.0, 0.0, 0.0], (t.size, 1))
+    sweep = np.column_stack((0.1 * (t - 1.0), np.zeros(t.size), np.ones(t.size)))
+    passing = docking(valve, t, sweep, level, tool)
+    assert passing.docked and passing.closest_m < 1e-9
+    assert passing.held_s == pytest.approx(0.6, abs=0.011)  # |x| <= 30 mm for 0.6 s
+    stopping = docking(valve, t, np.minimum(sweep, [0.0, 0.0, 1.0]), level, tool)
+    assert stopping.held_s == pytest.approx(t[-1] - 0.7, abs=0.011)  # from x = -30 mm on
+    tilted = np.tile([math.cos(0.4), math.sin(0.4), 0.0, 0.0], (t.size, 1))  # 45.8 deg about x
+    assert not docking(valve, t, sweep, tilted, tool).docked
+    assert docking(valve, t, sweep, tilted, tool).held_s == 0.0

@@ -158,6 +158,11 @@ def print_report(out: dict[str, Any], scenario: str, folder: Path) -> None:
                 *(out[f"docking_error_m_{s}"] * 1000 for s in ("p50", "p95", "max"))
             )
         )
+    if out["dock_held_s_p50"] is not None:
+        print(
+            f"fork held    in the hub for p50 {out['dock_held_s_p50']:.2f} s, "
+            f"least {out['dock_held_s_min']:.2f} s (the longest stretch within tolerance)"
+        )
     for mode, key in MODE_KEYS.items():
         if out[f"rmse_{key}_p_m_p50"] is None:
             continue

@@ -68,6 +68,12 @@ def docking_error_m(run: Run) -> float:
     return float(dock["closest_m"]) if isinstance(dock, Mapping) else math.inf
 
 
+def dock_held_s(run: Run) -> float | None:
+    """The longest time the run's fork stayed within the valve's tolerances (None: no valve)."""
+    dock = run.get("docking")
+    return float(dock["held_s"]) if isinstance(dock, Mapping) and "held_s" in dock else None
+
+
 def ran_away(run: Run) -> bool:
     """Whether the last resort acted in the run (its first rung or a later one)."""
     return any(fault in RUNAWAY_FAULTS for fault in run.get("faults", ()))
@@ -133,6 +139,9 @@ def report(runs: Sequence[Run], wall_s: float, replay: Mapping[int, str]) -> dic
     errors = [docking_error_m(run) for run in runs if math.isfinite(docking_error_m(run))]
     for stat, value in distribution(errors).items():
         out[f"docking_error_m_{stat}"] = value
+    held = [h for h in (dock_held_s(run) for run in runs if "error" not in run) if h is not None]
+    out["dock_held_s_p50"] = float(np.median(held)) if held else None
+    out["dock_held_s_min"] = min(held) if held else None
     for mode in FLYING_MODES:
         rows = [r for r in (mode_rmse(run, mode) for run in runs) if r is not None]
         key = MODE_KEYS[mode]

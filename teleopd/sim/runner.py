@@ -496,7 +496,7 @@ def summarize(
     dock = None
     if valve is not None and len(truth_t):
         tool = np.asarray(world.config.robot.end_effector_offset_m, dtype=float)
-        dock = docking(valve, truth_p, truth_q, tool)
+        dock = docking(valve, truth_t, truth_p, truth_q, tool)
     rmse = (
         tracking_rmse(telemetry.statuses, telemetry.times, truth_t, truth_p, truth_q)
         if len(truth_t)
@@ -565,7 +565,8 @@ def print_summary(summary: dict[str, object], folder: Path) -> None:
         verdict = "DOCKED" if dock["docked"] else "not docked"
         print(
             f"valve        {verdict}: closest {dock['closest_m'] * 1000:.1f} mm "
-            f"at {dock['angle_at_closest_deg']:.1f} deg"
+            f"at {dock['angle_at_closest_deg']:.1f} deg; held within tolerance for "
+            f"{dock['held_s']:.2f} s at most"
         )
     print(
         f"daemon       exit code {summary['daemon_exit_code']}, "

@@ -30,11 +30,14 @@ class ModeRmse:
 
 @dataclass(frozen=True)
 class Docking:
-    """How close the fork came to the valve, and whether it was within tolerance."""
+    """How close the fork came to the valve, whether it was within tolerance, and how long it
+    stayed there (a valve is turned with the fork in the hub, not in passing)."""
 
     docked: bool
     closest_m: float
     angle_at_closest_deg: float
+    held_s: float
+    """The longest stretch of time the fork stayed within both tolerances."""
 
 
 def _entered(statuses: Sequence[Status]) -> list[str]:
@@ -131,8 +134,11 @@ def tracking_rmse(
     return out
 
 
-def docking(valve: Valve, truth_p: Array, truth_q: Array, tool_offset_m: Array) -> Docking:
-    """Closest approach of the tool point to the valve hub, and if it was within tolerance.
+def docking(
+    valve: Valve, truth_t: Array, truth_p: Array, truth_q: Array, tool_offset_m: Array
+) -> Docking:
+    """Closest approach of the tool point to the valve hub, if it was within tolerance, and
+    the longest time it stayed within (samples at times truth_t).
 
     Docked means: at some instant the tool point was within tolerance_m of the hub while the
     fork's axis (the body z axis the tool sits on) was within tolerance_deg of the valve's axis.
@@ -141,8 +147,8 @@ def docking(valve: Valve, truth_p: Array, truth_q: Array, tool_offset_m: Array) 
     axis = np.asarray(valve.axis, dtype=float)
     axis = axis / np.linalg.norm(axis)
     best = (math.inf, math.nan)
-    docked = False
-    for p, q in zip(truth_p, truth_q, strict=True):
+    docked, held_s, since = False, 0.0, None
+    for t, p, q in zip(truth_t, truth_p, truth_q, strict=True):
         r = quat_to_matrix(q)
         distance = float(np.linalg.norm(p + r @ tool_offset_m - hub))
         fork = r @ (tool_offset_m / np.linalg.norm(tool_offset_m))
@@ -151,4 +157,8 @@ def docking(valve: Valve, truth_p: Array, truth_q: Array, tool_offset_m: Array) 
             best = (distance, angle)
         if distance <= valve.tolerance_m and angle <= valve.tolerance_deg:
             docked = True
-    return Docking(docked, best[0], best[1])
+            since = t if since is None else since
+            held_s = max(held_s, float(t - since))
+        else:
+            since = None
+    return Docking(docked, best[0], best[1], held_s)
