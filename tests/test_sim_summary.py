@@ -12,17 +12,11 @@ import pytest
 from protocol.telemetry import Status
 from teleopd.config import Config, WorldConfig
 from teleopd.scenario import Valve
+from teleopd.sim import summary as sim_summary
 from teleopd.sim.loopback import scenario
 from teleopd.sim.randomization import draw_world
 from teleopd.sim.runner import TelemetryLog, summarize
-from teleopd.sim.summary import (
-    docking,
-    failsafes,
-    faults_raised,
-    left_box,
-    mode_sequence,
-    ridden_through,
-)
+from teleopd.sim.summary import failsafes, faults_raised, left_box, mode_sequence, ridden_through
 from teleopd.sim.world import World
 from tests.helpers import quiet
 
@@ -110,11 +104,11 @@ def test_docking_says_how_long_the_fork_stayed_in_the_hub() -> None:
     t = np.arange(0.0, 2.0, 0.01)
     level = np.tile([1.0, 0.0, 0.0, 0.0], (t.size, 1))
     sweep = np.column_stack((0.1 * (t - 1.0), np.zeros(t.size), np.ones(t.size)))
-    passing = docking(valve, t, sweep, level, tool)
+    passing = sim_summary.docking(valve, t, sweep, level, tool)
     assert passing.docked and passing.closest_m < 1e-9
     assert passing.held_s == pytest.approx(0.6, abs=0.011)  # |x| <= 30 mm for 0.6 s
-    stopping = docking(valve, t, np.minimum(sweep, [0.0, 0.0, 1.0]), level, tool)
+    stopping = sim_summary.docking(valve, t, np.minimum(sweep, [0.0, 0.0, 1.0]), level, tool)
     assert stopping.held_s == pytest.approx(t[-1] - 0.7, abs=0.011)  # from x = -30 mm on
     tilted = np.tile([math.cos(0.4), math.sin(0.4), 0.0, 0.0], (t.size, 1))  # 45.8 deg about x
-    assert not docking(valve, t, sweep, tilted, tool).docked
-    assert docking(valve, t, sweep, tilted, tool).held_s == 0.0
+    assert not sim_summary.docking(valve, t, sweep, tilted, tool).docked
+    assert sim_summary.docking(valve, t, sweep, tilted, tool).held_s == 0.0
