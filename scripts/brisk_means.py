@@ -4,8 +4,8 @@ Each argument is a JSON object of MpcConfig overrides ('{}' is the defaults). A 
 ``teleopd.bench.mpc.our_mpc`` for that setting (the bench's FULL scenario on the nominal,
 disturbed and 50 ms-link plants, the brisk hand on the nominal and disturbed plants) and
 tests/test_mpc.py's 90° pitch step on the RK4 model, printed as one JSON line: the bench's keys
-for our MPC, and the step's wander (the largest position excursion, m) and settle time (s,
-attitude within 2° from then on).
+for our MPC, the step's wander (the largest position excursion, m) and settle time (s,
+attitude within 2° from then on), and the valve twist's wander (m, ``valve_twist``).
 docs/brisk.md's tables come from it:
 
     python scripts/brisk_means.py '{}' '{"max_attitude_error_rad": 0.5}'
@@ -21,7 +21,7 @@ import numpy as np
 
 from teleopd.bench import mpc as bench
 from teleopd.config import MpcConfig, RobotConfig
-from teleopd.geometry import quat_error_angle, quat_from_axis_angle
+from teleopd.geometry import quat_error_angle, quat_from_axis_angle, quat_mul
 
 ROBOT = RobotConfig()
 PITCH_90 = quat_from_axis_angle((0.0, 1.0, 0.0), 0.5 * math.pi)
@@ -37,6 +37,28 @@ def step_90(cfg: MpcConfig, seconds: float = 6.0) -> tuple[float, float]:
     return float(np.abs(flight.states[:, :3]).max()), float(settle)
 
 
+def _raised_cosine(x: float) -> float:
+    """0 before 0, 1 after 1, a half cosine between."""
+    return 0.5 - 0.5 * math.cos(math.pi * min(max(x, 0.0), 1.0))
+
+
+def valve_attitude(t: float) -> np.ndarray:
+    """The paper's valve on the MPC's own model: pitch 90° over 4.5 s, then from 7 s a 60°
+    twist about the fork (world x) over 3 s, both raised-cosine."""
+    pitch = quat_from_axis_angle((0.0, 1.0, 0.0), 0.5 * math.pi * _raised_cosine(t / 4.5))
+    twist = quat_from_axis_angle(
+        (1.0, 0.0, 0.0), math.radians(60.0) * _raised_cosine((t - 7.0) / 3.0)
+    )
+    return quat_mul(twist, pitch)
+
+
+def valve_twist(cfg: MpcConfig) -> float:
+    """The largest position excursion (m) during the valve's twist and the second after it,
+    holding the origin: the drift that takes the fork out of the hub (docs/brisk.md)."""
+    flight = bench.fly_model(ROBOT, cfg, np.zeros(3), valve_attitude, 11.0)
+    return float(np.linalg.norm(flight.states[700:, :3], axis=1).max())
+
+
 def main() -> None:
     """One JSON line per setting given."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -46,6 +68,7 @@ def main() -> None:
         cfg = MpcConfig(**{"time_budget_ms": 1e9, **overrides})  # a slow tick must not count
         figures = bench.our_mpc(cfg)
         figures["step_wander_m"], figures["step_settle_s"] = step_90(cfg)
+        figures["valve_twist_wander_m"] = valve_twist(cfg)
         figures = {key: round(value, 4) for key, value in figures.items()}
         print(json.dumps({"mpc": overrides, **figures}), flush=True)
 

@@ -121,6 +121,15 @@ def test_verdicts_say_how_a_run_ended() -> None:
     assert runaway == "runaway, docked, closest 2.0 mm"
 
 
+def test_a_fork_in_the_hub_of_a_session_flown_otherwise_is_not_docked() -> None:
+    """Seed 7 of a stiff [mpc] row: Operation refused after Locking (the robot pitched 11 deg
+    off), the fork drifted within 9.8 mm of the hub in Locking. The session was not flown."""
+    drifted = _summary(3, modes_as_expected=False)
+    assert verdict(drifted) == "modes not as expected, not docked, closest 4.0 mm"
+    out = report([_summary(0), drifted], wall_s=1.0, replay={0: "", 3: ""})
+    assert (out["runs"], out["docked"]) == (2, 1)
+
+
 def test_replay_line_names_only_what_differs_from_the_defaults(tmp_path: Path) -> None:
     default = FlightRequest("paper_experiment", DEFAULT_CONFIG, DEFAULT_WORLD, 4, tmp_path)
     assert default.replay_command(lockstep=True) == (

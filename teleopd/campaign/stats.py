@@ -57,9 +57,16 @@ def distribution(values: Sequence[float]) -> dict[str, float | None]:
 
 
 def docked(run: Run) -> bool:
-    """Whether the run flew and its fork reached the valve within tolerance."""
+    """Whether the run flew the session as scripted (its modes as expected) and its fork reached
+    the valve within tolerance: a fork that drifts into the hub while a mode change was refused
+    has not docked the session."""
     dock = run.get("docking")
-    return "error" not in run and isinstance(dock, Mapping) and bool(dock["docked"])
+    return (
+        "error" not in run
+        and bool(run.get("modes_as_expected", True))
+        and isinstance(dock, Mapping)
+        and bool(dock["docked"])
+    )
 
 
 def docking_error_m(run: Run) -> float:
@@ -109,6 +116,8 @@ def verdict(run: Run) -> str:
         words.append("runaway")
     if run.get("left_geofence"):
         words.append("left the geofence")
+    if not run.get("modes_as_expected", True):
+        words.append("modes not as expected")
     if run.get("docking") is None:
         words.append("no valve")
     else:
