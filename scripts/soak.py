@@ -19,9 +19,10 @@ misses than that fails every 10 minutes that contain it, one with fewer fails no
 Missed by itself: beside the daemon runs ``scripts/host_stalls.py``, a real-time sleeper that
 only the kernel or the hypervisor can hold up. A missed deadline d (the daemon's stats list
 when each was) is the host's if that sleeper was stalled at some time in [d, d + one period):
-the virtual machine itself did not run then. The report gives the missed
-ticks, the host's share, the rest (the budget's), and the host's stalls and steal time. Where
-the sleeper cannot run real-time (not root) or the log is unreadable, nothing is the host's.
+the virtual machine itself did not run then. The report gives the missed ticks
+(``missed_ticks``), the host's share (``missed_ticks_host``; the budget takes the rest), and
+the host's stalls and steal time. Where the sleeper cannot run real-time (not root), nothing
+is the host's.
 (On the project's VM, CI soaks missed 1 to 290 ticks on the same code, the high counts with
 the daemon's compute p99 four times its usual: docs/performance.md#soak.)
 Faults that do not change the mode (mpc_overrun: one tick flown by the fallback;

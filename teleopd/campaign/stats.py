@@ -148,7 +148,7 @@ def report(runs: Sequence[Run], wall_s: float, replay: Mapping[int, str]) -> dic
     errors = [docking_error_m(run) for run in runs if math.isfinite(docking_error_m(run))]
     for stat, value in distribution(errors).items():
         out[f"docking_error_m_{stat}"] = value
-    held = [h for h in (dock_held_s(run) for run in runs if "error" not in run) if h is not None]
+    held = [h for h in map(dock_held_s, runs) if h is not None]  # a run that did not fly has none
     out["dock_held_s_p50"] = float(np.median(held)) if held else None
     out["dock_held_s_min"] = min(held) if held else None
     for mode in FLYING_MODES:
