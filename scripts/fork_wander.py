@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from teleopd.geometry import quat_to_matrix
 from teleopd.recording import load_session
 from teleopd.scenario import load_scenario
 from teleopd.sim.runner import FLIGHT_LOGS, scenario_path
+from teleopd.sim.summary import fork_off_valve, valve_frame
 
 
 def wander(folder: Path, first: str, last: str) -> dict[str, float]:
@@ -35,15 +35,14 @@ def wander(folder: Path, first: str, last: str) -> dict[str, float]:
     start, end = scenario.span(first)[0], scenario.span(last)[1]
     session = load_session(folder / FLIGHT_LOGS)
     tool = np.array(session.config.robot.end_effector_offset_m)
-    hub = np.array(valve.position_m)
+    hub, axis = valve_frame(valve)
     poses = [r for r in session.records if r["kind"] == "mocap" and "robot" in r["bodies"]]
     t0 = poses[0]["now"]  # the world's clock starts with the daemon's first message
     distances = []
     for record in poses:
         if start <= record["now"] - t0 <= end:
             _, _, p, q = record["bodies"]["robot"]
-            tip = np.array(p) + quat_to_matrix(np.array(q)) @ tool
-            distances.append(float(np.linalg.norm(tip - hub)))
+            distances.append(fork_off_valve(hub, axis, np.array(p), np.array(q), tool)[0])
     d = np.array(distances) * 1e3
     return {
         "min_mm": float(d.min()),

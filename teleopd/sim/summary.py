@@ -134,6 +134,24 @@ def tracking_rmse(
     return out
 
 
+def valve_frame(valve: Valve) -> tuple[Array, Array]:
+    """The valve's hub (m) and unit turning axis, for ``fork_off_valve``."""
+    axis = np.asarray(valve.axis, dtype=float)
+    return np.asarray(valve.position_m, dtype=float), axis / np.linalg.norm(axis)
+
+
+def fork_off_valve(
+    hub: Array, axis: Array, p: Array, q: Array, tool_offset_m: Array
+) -> tuple[float, float]:
+    """How far the fork is from sitting in the valve (hub, unit axis: ``valve_frame``) with the
+    robot at (p, q): the tool point's distance from the hub (m) and the fork's angle off the
+    axis (deg; the fork is the body z axis the tool sits on)."""
+    r = quat_to_matrix(q)
+    distance = float(np.linalg.norm(p + r @ tool_offset_m - hub))
+    fork = r @ (tool_offset_m / np.linalg.norm(tool_offset_m))
+    return distance, math.degrees(math.acos(max(-1.0, min(1.0, float(fork @ axis)))))
+
+
 def docking(
     valve: Valve, truth_t: Array, truth_p: Array, truth_q: Array, tool_offset_m: Array
 ) -> Docking:
@@ -141,18 +159,13 @@ def docking(
     the longest time it stayed within (samples at times truth_t).
 
     Docked means: at some instant the tool point was within tolerance_m of the hub while the
-    fork's axis (the body z axis the tool sits on) was within tolerance_deg of the valve's axis.
+    fork's axis was within tolerance_deg of the valve's axis (``fork_off_valve``).
     """
-    hub = np.asarray(valve.position_m, dtype=float)
-    axis = np.asarray(valve.axis, dtype=float)
-    axis = axis / np.linalg.norm(axis)
+    hub, axis = valve_frame(valve)
     best = (math.inf, math.nan)
     docked, held_s, since = False, 0.0, None
     for t, p, q in zip(truth_t, truth_p, truth_q, strict=True):
-        r = quat_to_matrix(q)
-        distance = float(np.linalg.norm(p + r @ tool_offset_m - hub))
-        fork = r @ (tool_offset_m / np.linalg.norm(tool_offset_m))
-        angle = math.degrees(math.acos(max(-1.0, min(1.0, float(fork @ axis)))))
+        distance, angle = fork_off_valve(hub, axis, p, q, tool_offset_m)
         if distance < best[0]:
             best = (distance, angle)
         if distance <= valve.tolerance_m and angle <= valve.tolerance_deg:
