@@ -557,6 +557,12 @@ class MpcConfig(Section):
     the measured angle, so that it turns the servo the way the reference goes rather than the
     way its linearized attitude error points (which runs into the servo range's end). 1: as
     far as it is."""
+    command_latency_s: NonNegFloat = 0.0
+    """Time from a control tick to its command acting on the actuators (link, flight
+    controller, ESCs and servo electronics). The MPC carries its state over it under the
+    commands already sent, and plans from there (teleopd.control.latency); the servo model and
+    the disturbance observer delay the commands by it too. 0: no such prediction (the
+    authors')."""
     feedforward: bool = True
     """Track the target's own velocity and body rate (filtered differences), not rest."""
     feedforward_time_constant_s: PositiveFloat = 0.1

@@ -27,7 +27,6 @@ fault is, so the core stays in idle and refuses every gesture from then on.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -47,6 +46,7 @@ from protocol.telemetry import (
 from teleopd.config import Config
 from teleopd.control.airframe import Array
 from teleopd.control.allocation import PdController
+from teleopd.control.latency import InFlight, lagged
 from teleopd.control.mpc import Mpc
 from teleopd.core import Body, Core, PoseSample, TickResult
 from teleopd.estimation import Estimator, State
@@ -112,32 +112,36 @@ class Journal(Protocol):
 
 
 class ServoModel:
-    """The servo angles the MPC needs as state: the commands through their first-order lag."""
+    """The servo angles the MPC needs as state: the commands, once their latency has passed,
+    through the servos' first-order lag."""
 
-    def __init__(self, time_constant_s: float) -> None:
-        """Start at zero tilt, the hover the world starts in."""
+    def __init__(self, time_constant_s: float, latency_s: float = 0.0) -> None:
+        """Start at zero tilt, the hover the world starts in; a command acts latency_s after
+        it is sent (the MPC's command_latency_s)."""
         self.angles = np.zeros(4)
-        self._command = np.zeros(4)
         self._tau = time_constant_s
+        self._flight = InFlight(latency_s, self.angles)
         self._t: float | None = None
 
     def advance(self, now: float) -> Array:
-        """The angles at now, given that the last command has been applied since the last call."""
+        """The angles at now, given the commands sent so far."""
         self.angles = self.angles_at(now)
         self._t = now
+        self._flight.forget(now)
         return self.angles
 
     def angles_at(self, at: float) -> Array:
         """The angles at at (a new array) without advancing the model."""
+        angles = self.angles.copy()
         if self._t is None or at <= self._t:
-            return self.angles.copy()
-        blend = 1.0 - math.exp(-(at - self._t) / self._tau)
-        angles: Array = self.angles + blend * (self._command - self.angles)
+            return angles
+        for duration, command in self._flight.segments(self._t, at):
+            angles = lagged(angles, command, duration, self._tau)
         return angles
 
-    def command(self, servo: Array) -> None:
-        """Remember the command just sent."""
-        self._command = np.array(servo, dtype=float)
+    def command(self, servo: Array, now: float) -> None:
+        """Remember the command sent at now."""
+        self._flight.sent(now, servo)
 
 
 class Pilot:
@@ -157,7 +161,7 @@ class Pilot:
         actuators = output_profile(config.mavlink.profile).setpoints == "actuator"
         self.mpc = Mpc(config.robot, mpc_config, 1.0 / config.modes.rate_hz) if actuators else None
         self.fallback = PdController(config.robot, config.fallback)
-        self.servos = ServoModel(config.robot.servo_time_constant_s)
+        self.servos = ServoModel(config.robot.servo_time_constant_s, config.mpc.command_latency_s)
         self.last_tick: TickResult | None = None
         self.last_setpoint: Setpoint | None = None
         self.last_state: State | None = None
@@ -234,7 +238,7 @@ class Pilot:
             setpoint = None
         self._control_faults = _setpoint_faults(setpoint)
         if isinstance(setpoint, ActuatorSetpoint):
-            self.servos.command(setpoint.servo)
+            self.servos.command(setpoint.servo, now)
         self.last_setpoint = setpoint
         if self.journal is not None:
             self.journal.control(now, setpoint)

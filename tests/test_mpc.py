@@ -278,14 +278,10 @@ def test_target_motion_follows_a_fast_target_at_every_control_rate(control_hz: f
     assert motion.velocity == pytest.approx([speed, 0.0, 0.0], abs=0.1)
 
 
-@pytest.mark.parametrize(("latency_ticks", "settled_tick"), [(3, 200), (5, 400)])
-def test_rotor_lag_and_command_latency_leave_a_step_damped(
-    latency_ticks: int, settled_tick: int
-) -> None:
-    # The plant's rotors lag their commands by 94 ms and commands arrive 30 or 50 ms late: the
-    # MPC predicts the first (its rotor states), its feedback absorbs the second. Without the
-    # rotor states 30 ms left an 8° oscillation and 50 ms overturned the robot.
-    mpc = Mpc(ROBOT, CFG)
+def _late_step(cfg: MpcConfig, latency_ticks: int) -> tuple[list[float], np.ndarray]:
+    """A 0.5 m step in x on the RK4 model whose rotors lag 94 ms and whose commands arrive
+    latency_ticks control ticks (10 ms each) late: attitude error (deg) and position per tick."""
+    mpc = Mpc(ROBOT, cfg)
     model, target = mpc.model, np.array([0.5, 0.0, 0.0])
     x, acting = model.hover_state(np.zeros(3)), model.hover_input()
     in_flight = [model.hover_input()] * latency_ticks  # commands sent, not yet arrived
@@ -301,8 +297,19 @@ def test_rotor_lag_and_command_latency_leave_a_step_damped(
             x = model.step(x, acting, 1e-3)
         angles.append(math.degrees(quat_error_angle(x[6:10], IDENTITY_Q)))
         positions.append(x[:3].copy())
+    return angles, np.array(positions) - target
+
+
+@pytest.mark.parametrize(("latency_ticks", "settled_tick"), [(3, 200), (5, 400)])
+def test_rotor_lag_and_command_latency_leave_a_step_damped(
+    latency_ticks: int, settled_tick: int
+) -> None:
+    # The plant's rotors lag their commands by 94 ms and commands arrive 30 or 50 ms late: the
+    # MPC predicts the first (its rotor states), its feedback absorbs the second. Without the
+    # rotor states 30 ms left an 8° oscillation and 50 ms overturned the robot.
+    angles, errors = _late_step(CFG, latency_ticks)
     assert max(angles) < 10.0 and max(angles[settled_tick:]) < 0.5
-    assert np.abs(np.array(positions[300:]) - target).max() < 0.01
+    assert np.abs(errors[300:]).max() < 0.01
 
 
 def _prepared_flight(predict_ahead: bool) -> tuple[np.ndarray, np.ndarray, list[MpcResult]]:
@@ -442,3 +449,23 @@ def test_lifted_low_rotors_carry_the_valve_twist_through_the_allocation_singular
         assert np.abs(flight.states[500:, :3]).max() < 0.1  # holds its place while turning
     assert errors["plain"][-100:].min() > 10.0
     assert errors["lifted"][-1] < 2.0
+
+
+STIFF = CFG.model_copy(
+    update={"w_p_xy": 1200.0, "w_p_z": 1600.0, "w_q_xy": 2400.0, "w_q_z": 4800.0}
+)
+"""Four times the authors' position weights and eight times their attitude weights."""
+
+
+@pytest.mark.parametrize(("cfg", "latency_ticks"), [(STIFF, 5), (CFG, 8)])
+def test_predicting_over_the_latency_keeps_a_step_damped(
+    cfg: MpcConfig, latency_ticks: int
+) -> None:
+    # Carried over the latency, the loop flies as it does without one; blind, 50 ms rang at
+    # stiff weights (5° after 2 s) and 80 ms overturned the robot at the authors'.
+    predicted = cfg.model_copy(update={"command_latency_s": 0.01 * latency_ticks})
+    angles, errors = _late_step(predicted, latency_ticks)
+    assert max(angles) < 10.0 and max(angles[200:]) < 0.5
+    assert np.abs(errors[300:]).max() < 0.01
+    blind_angles, blind_errors = _late_step(cfg, latency_ticks)
+    assert max(blind_angles[200:]) > 0.5 or np.abs(blind_errors[300:]).max() > 0.01

@@ -289,18 +289,20 @@ def fly(
     plant_options: PlantConfig,
     robot: RobotConfig,
     hold_start: bool = False,
+    command_latency_s: float = 0.0,
 ) -> Flight:
     """Fly the scenario with controller from a level hover at the start point, at t = 0 (the
     benchmark's start; plant_options.start is teleopd sim's). hold_start: on the trim the flight
     controller's position hold found there (teleopd sim's position_hold start), not on four
-    equal hover thrusts."""
+    equal hover thrusts. command_latency_s: the latency the controller assumes, by which the
+    servo model delays its commands (the plant's own is plant_options.command_latency_s)."""
     plant = Plant(robot, plant_options, seed=scenario.seed)
     plant.reset(START_P, IDENTITY_Q)
     if hold_start:
         loop = OwnLoop(PdController(robot))
         settle_in_position_hold(plant, loop, START_P, IDENTITY_Q, MOCAP_HZ)
     estimator = Estimator(EstimationConfig())
-    servos = ServoModel(robot.servo_time_constant_s)
+    servos = ServoModel(robot.servo_time_constant_s, command_latency_s)
     target = scenario.targets()
     mocap: deque[tuple[float, Array, Array]] = deque()  # sampled, not yet arrived
     n_mocap = n_imu = 0  # samples taken so far
@@ -324,7 +326,7 @@ def fly(
         target_p, target_q = target(now)
         thrust, servo, step_ms = controller(x, target_p, target_q, now)
         plant.apply(thrust, servo, now)
-        servos.command(servo)
+        servos.command(servo, now)
         truth = plant.state()
         rows.append((now, target_p, target_q, truth.p, truth.q, step_ms))
     return Flight(*(np.array(column) for column in zip(*rows, strict=True)))
@@ -420,7 +422,8 @@ def our_mpc(mpc_config: MpcConfig, quick: bool = False) -> dict[str, float]:
 
     def ours(plant: PlantConfig, flown: Scenario = scenario) -> Flight:
         """Our MPC, fresh, on a plant with these options."""
-        return fly(mpc_controller(Mpc(robot, mpc_config)), flown, plant, robot)
+        controller = mpc_controller(Mpc(robot, mpc_config))
+        return fly(controller, flown, plant, robot, command_latency_s=mpc_config.command_latency_s)
 
     nominal = ours(NOMINAL)
     load = os.getloadavg()[0]  # over the last minute: while our step times were taken

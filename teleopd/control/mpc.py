@@ -9,7 +9,10 @@ penalty, so they are hard whenever that is feasible). z_0 = 0: x̄ is the measur
 the rotor thrusts are the commands flown through the rotors' known 94 ms lag
 (``DisturbanceObserver.rotor_thrust``). With that lag in the prediction a command latency of
 30 ms leaves the loop well damped and 50 ms still stable; without it 25 ms made it ring and
-30 ms diverge in the benchmark's MuJoCo plant.
+30 ms diverge in the benchmark's MuJoCo plant. A known command latency
+(``command_latency_s``) is predicted too: x̄ is then the measured state carried over it under
+the commands in flight (``teleopd.control.latency``), and the horizon starts where the command
+being solved for starts to act; on the RK4 plant 80 ms then flies as 0 ms does (tests/test_mpc.py).
 Costs are the authors' weights; thrust and servo angle are weighed against the static
 allocation that would hold the current attitude (see hold_input), so no weight pulls the steady
 state off target; the servo-command-minus-angle term damps servo motion. Feedforward
@@ -60,6 +63,7 @@ from protocol.telemetry import MPC_FAILED, MPC_OVERRUN
 from teleopd.config import ModesConfig, MpcConfig, RobotConfig
 from teleopd.control.airframe import Array
 from teleopd.control.allocation import Allocation, Allocator, PdController
+from teleopd.control.latency import InFlight, lagged, predict
 from teleopd.control.model import (
     DIST_DIM,
     ERROR_DIM,
@@ -117,7 +121,7 @@ class Plan:
         self._n, self._z, self._w = n, z, w
 
     def states(self) -> Array:
-        """(N + 1, 17) predicted states, [0] the measured one."""
+        """(N + 1, 17) predicted states, [0] the measured one carried over the command latency."""
         if self._z is None:
             return np.tile(np.nan_to_num(self._x0), (self._n + 1, 1))
         return np.vstack((self._x0, self._model.retract(self._x_bar, self._z)))
@@ -256,20 +260,26 @@ class DisturbanceObserver:
         """Start the residual afresh at the next sample (this tick's state was unusable)."""
         self._now = None
 
-    def rotors_at(self, cmd: Array, now: float) -> Array:
-        """The rotors' thrust (4) at now under command cmd (8) since the last sample (settled on
-        cmd after a gap); the observer is not changed."""
-        h = math.inf if self._now is None else now - self._now
-        settle = math.exp(-h / self.model.airframe.rotor_tau) if 0.0 <= h <= self._dt else 0.0
-        thrust: Array = cmd[THRUST] + (self._u[THRUST] - cmd[THRUST]) * settle
+    def rotors_at(self, flight: InFlight, now: float) -> Array:
+        """The rotors' thrust (4, a new array) at now under the commands (8) in flight since
+        the last sample (settled on the one acting at now after a gap); the observer is not
+        changed."""
+        last = self._now
+        if last is None or not 0.0 <= now - last <= self._dt:
+            return flight.acting(now)[THRUST].copy()
+        thrust: Array = self._u[THRUST].copy()
+        tau = self.model.airframe.rotor_tau
+        for duration, command in flight.segments(last, now):
+            thrust = lagged(thrust, command[THRUST], duration, tau)
         return thrust
 
-    def update(self, x: Array, cmd: Array, now: float) -> None:
-        """Advance the rotors under command cmd (8) to now, then fold the residual into d̂."""
+    def update(self, x: Array, flight: InFlight, now: float) -> None:
+        """Advance the rotors under the commands (8) in flight to now, then fold the residual
+        into d̂."""
         h = 0.0 if self._now is None else now - self._now
         interval = 0.0 < h <= self._dt
-        self._u[THRUST] = self.rotors_at(cmd, now)
-        self._u[SERVO_CMD] = cmd[SERVO_CMD]
+        self._u[THRUST] = self.rotors_at(flight, now)
+        self._u[SERVO_CMD] = flight.acting(now)[SERVO_CMD]
         start = self.rates[_VW]  # this interval's start is the last one's end
         self.rates = self.model.dynamics(x, self._u)
         if interval:
@@ -427,6 +437,7 @@ class Mpc:
         self.observer = DisturbanceObserver(self.model, mpc, self.dt)
         self._dist = self.observer.estimate
         self.motion = TargetMotion(mpc, self.dt, target_period_s)
+        self.flight = InFlight(mpc.command_latency_s, self._u_bar)
 
     # -- QP construction (init only) ---------------------------------------------------------
 
@@ -533,7 +544,8 @@ class Mpc:
         self._limits = np.array([[cfg.max_speed_m_s], [cfg.max_body_rate_rad_s]])
         self._ref = np.zeros(NE)  # z the stages are weighed against at t = 0 ...
         self._ref_rate = np.zeros(NE)  # ... and its rate over the horizon (p and dtheta)
-        self._stage_t = self.dt * np.arange(1.0, n + 1.0)[:, None]  # time of z_1..z_N
+        # Time of z_1..z_N from the tick: the horizon starts once the command acts.
+        self._stage_t = cfg.command_latency_s + self.dt * np.arange(1.0, n + 1.0)[:, None]
         self._solver = QpSolver(
             p_mat,
             self._q,
@@ -560,6 +572,7 @@ class Mpc:
         self._u_bar = self.model.hover_input()
         self.observer.reset()
         self.motion.reset()
+        self.flight.reset(self._u_bar)
         self._prepared = None
 
     def prepare(
@@ -624,24 +637,28 @@ class Mpc:
         n = self.n
         status, iterations, relinearized = "invalid input", 0, False
         fault: str | None = MPC_FAILED
-        x_lin, used = x_meas, False
+        x_lin = x_start = x_meas
+        used = False
         unit_q = _normalised(x_meas, target_p, target_q)
         if unit_q is not None:
             target_q = unit_q
             try:
-                self.observer.update(x_meas, self._u_bar, now)  # also the rotors' thrust at now
+                self.observer.update(x_meas, self.flight, now)  # also the rotors' thrust at now
+                self.flight.forget(now)
                 used = prepared is not None and prepared.matches(
                     target_p, target_q, now, feedforward
                 )
                 if used:
-                    self._feed_back(x_meas)
+                    x_start, rotors = self._ahead(x_meas, self.observer.rotor_thrust, now)
+                    self._feed_back(x_start, rotors)
                 else:
                     if not feedforward:
                         self.motion.reset()
                     if prepared is None:  # a stale preparation has already moved the target on
                         self.motion.update(target_p, target_q, now)
                     relinearized = self._build(x_meas, target_p, target_q, now)
-                x_lin = self._x_bar.copy()
+                    x_start = self._x_bar
+                x_lin, x_start = self._x_bar.copy(), x_start.copy()
                 self._solver.update(self._q, self._l, self._u)
                 result = self._solver.solve()
             except (osqp.OSQPException, ValueError) as error:
@@ -662,11 +679,12 @@ class Mpc:
         if not all_finite(u):
             u, fault = self.model.hover_input(), MPC_FAILED
         plan = (
-            Plan(self.model, x_meas, x_lin, plan_u, n, z, w)
+            Plan(self.model, x_start, x_lin, plan_u, n, z, w)
             if fault is None
             else Plan(self.model, x_meas, x_meas, u, n, None, None)
         )
         self._u_bar = u
+        self.flight.sent(now, u)
         return MpcResult(
             thrust=u[THRUST].copy(),
             servo_cmd=u[SERVO_CMD].copy(),
@@ -681,14 +699,16 @@ class Mpc:
         )
 
     def _build(self, x_bar: Array, target_p: Array, target_q: Array, at: float) -> bool:
-        """Write the QP data for time at around x̄, z_0 = 0 (and, if stale, refresh the dynamics
-        values in the solver; the vectors are handed over at the tick); True if refreshed.
+        """Write the QP data for the tick at `at` around x̄, the state x_bar then carried over
+        the command latency, z_0 = 0 (and, if stale, refresh the dynamics values in the solver;
+        the vectors are handed over at the tick); True if refreshed.
 
         The target's motion (``self.motion``) must already include target at at.
         """
         u_bar, drift = self._u_bar, self._drift
+        x_bar, rotors = self._ahead(x_bar, self.observer.rotors_at(self.flight, at), at)
         thrust = self._rotors
-        thrust[:] = self.observer.rotors_at(u_bar, at)
+        thrust[:] = rotors
         self._acting[THRUST] = thrust
         self._acting[SERVO_CMD] = u_bar[SERVO_CMD]
         drift[:ERROR_DIM] = self.model.error_rate(x_bar, self.model.dynamics(x_bar, self._acting))
@@ -775,14 +795,22 @@ class Mpc:
             ew * oz + (ex * oy - ey * ox),
         ]  # fmt: skip
 
-    def _feed_back(self, x: Array) -> None:
-        """Start the prepared QP from measured x: z_0 = x ⊟ x̄ (the rotors' thrust: the
-        observer's now minus the build's) enters the first dynamics row as Ad z_0 and the
-        first servo-lag term as (a_cmd - a_0); the observer's newest estimate corrects Gamma c.
+    def _ahead(self, x: Array, thrust: Array, at: float) -> tuple[Array, Array]:
+        """State x (17) and the rotors' thrust (4) at at, carried over the command latency
+        under the commands in flight: where the horizon starts (teleopd.control.latency)."""
+        if self.flight.latency_s == 0.0:
+            return x, thrust
+        return predict(self.model, x, thrust, self._dist, self.flight, at)
+
+    def _feed_back(self, x: Array, thrust: Array) -> None:
+        """Start the prepared QP from x, the measured state at the horizon's start, and the
+        rotors' thrust then: z_0 = x ⊟ x̄ (thrust minus the build's) enters the first
+        dynamics row as Ad z_0 and the first servo-lag term as (a_cmd - a_0); the observer's
+        newest estimate corrects Gamma c.
         """
         z0 = self._z0
         z0[:ERROR_DIM] = self.model.local(self._x_bar, x)
-        z0[ET] = self.observer.rotor_thrust - self._rotors
+        z0[ET] = thrust - self._rotors
         c_d = self._c_d + self._gamma_vw @ (self._dist - self._dist_built)
         self._l_dyn[:] = c_d
         self._u_dyn[:] = c_d

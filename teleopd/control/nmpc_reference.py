@@ -32,6 +32,7 @@ import numpy as np
 from teleopd.config import MpcConfig, RobotConfig
 from teleopd.control.airframe import Array
 from teleopd.control.allocation import Allocator
+from teleopd.control.latency import InFlight
 from teleopd.control.model import (
     INPUT_DIM,
     SERVO_CMD,
@@ -160,6 +161,7 @@ class ReferenceNmpc:
         self._par = np.zeros(slots["dist"].stop)
         self._stage_t = self.dt * np.arange(1.0, n + 1.0)
         self._u_bar = self.model.hover_input()
+        self.flight = InFlight(0.0, self._u_bar)  # the authors' NMPC predicts no latency
         hover = np.concatenate((self.model.hover_state(np.zeros(3)), self._u_bar[THRUST]))
         self._guess = np.concatenate((np.tile(hover, n + 1), np.tile(self._u_bar, n), slacks))
         self._lam_x = np.zeros_like(self._guess)
@@ -193,7 +195,8 @@ class ReferenceNmpc:
         start = time.perf_counter()
         x = np.array(x, dtype=float)
         x[Q] /= math.sqrt(x[Q] @ x[Q])
-        self.observer.update(x, self._u_bar, now)
+        self.observer.update(x, self.flight, now)
+        self.flight.forget(now)
         dist = self.observer.estimate
         hold = hold_input(self.model, self._allocator, x[Q], dist)
         target_q = np.asarray(target_q, dtype=float)
@@ -230,6 +233,7 @@ class ReferenceNmpc:
         self._lam_g = sol["lam_g"].full().ravel()
         u = np.clip(self._guess[self._iu : self._iu + INPUT_DIM], self.u_min, self.u_max)
         self._u_bar = u
+        self.flight.sent(now, u)
         return u[THRUST].copy(), u[SERVO_CMD].copy(), (time.perf_counter() - start) * 1e3
 
 
