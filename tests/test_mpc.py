@@ -312,12 +312,14 @@ def test_rotor_lag_and_command_latency_leave_a_step_damped(
     assert np.abs(errors[300:]).max() < 0.01
 
 
-def _prepared_flight(predict_ahead: bool) -> tuple[np.ndarray, np.ndarray, list[MpcResult]]:
+def _prepared_flight(
+    predict_ahead: bool, cfg: MpcConfig = CFG
+) -> tuple[np.ndarray, np.ndarray, list[MpcResult]]:
     """A 90 degree pitch and a 1 m step flown twice from the same states: by an Mpc that builds
     each tick's QP at the tick, and by one prepared 10 ms ahead from a constant-velocity guess
     of the last tick's state (predict_ahead; else that state as it was). Commands of both,
     the second's results."""
-    built, prepared = Mpc(ROBOT, CFG), Mpc(ROBOT, CFG)
+    built, prepared = Mpc(ROBOT, cfg), Mpc(ROBOT, cfg)
     target_p = np.array([1.0, 0.0, 1.0])
     x = built.model.hover_state(np.array([0.0, 0.0, 1.0]))
     ours, theirs, results = [], [], []
@@ -338,14 +340,19 @@ def _prepared_flight(predict_ahead: bool) -> tuple[np.ndarray, np.ndarray, list[
     return np.array(ours), np.array(theirs), results
 
 
-@pytest.mark.parametrize("predict_ahead", [True, False])
+@pytest.mark.parametrize(
+    ("predict_ahead", "latency_s"), [(True, 0.0), (False, 0.0), (True, 0.03), (False, 0.03)]
+)
 def test_a_prepared_tick_commands_what_a_tick_built_at_the_measurement_would(
-    predict_ahead: bool,
+    predict_ahead: bool, latency_s: float
 ) -> None:
     # The tick adds z_0 = x - x_pred to the prepared QP: the prediction's error (a guess of
     # the position 10 ms ahead, or no prediction at all) changes the command only through
-    # the linearization point, far below the command's own scale.
-    ours, theirs, results = _prepared_flight(predict_ahead)
+    # the linearization point, far below the command's own scale. With a latency the tick
+    # carries that deviation over it by the linearized flow, where a built tick carries the
+    # measurement itself through the model.
+    cfg = CFG.model_copy(update={"command_latency_s": latency_s})
+    ours, theirs, results = _prepared_flight(predict_ahead, cfg)
     assert all(r.prepared for r in results[1:]) and not results[0].prepared
     assert all(r.fault is None for r in results)
     assert np.abs(ours[:, :4] - theirs[:, :4]).max() < 0.02 * HOVER_THRUST

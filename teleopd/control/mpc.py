@@ -82,6 +82,7 @@ from teleopd.control.model import (
     W,
     attitude_error,
     discretize,
+    expm,
 )
 from teleopd.control.qp import TIME_LIMIT_VAL, QpSolver
 from teleopd.geometry import all_finite, quat_mul_f, rotate_f
@@ -108,23 +109,24 @@ class Plan:
     def __init__(
         self,
         model: RobotModel,
-        x0: Array,
         x_bar: Array,
+        z0: Array,
         u: Array,
         n: int,
         z: Array | None,
         w: Array | None,
     ) -> None:
-        """Plan from the measured x0: error states z (n, 16) around x_bar and input deviations
-        w (n, 8) from u, or (z, w None) u and x0 held over the horizon (the fallback flew)."""
-        self._model, self._x0, self._x_bar, self._u = model, x0, x_bar, u
+        """Plan from x̄ ⊞ z0, the measured state at the horizon's start: error states z (n, 16)
+        around x_bar and input deviations w (n, 8) from u, or (z, w None) u and x_bar held over
+        the horizon (the fallback flew)."""
+        self._model, self._x_bar, self._z0, self._u = model, x_bar, z0, u
         self._n, self._z, self._w = n, z, w
 
     def states(self) -> Array:
-        """(N + 1, 17) predicted states, [0] the measured one carried over the command latency."""
+        """(N + 1, 17) predicted states, [0] the measured one (carried over the latency)."""
         if self._z is None:
-            return np.tile(np.nan_to_num(self._x0), (self._n + 1, 1))
-        return np.vstack((self._x0, self._model.retract(self._x_bar, self._z)))
+            return np.tile(np.nan_to_num(self._x_bar), (self._n + 1, 1))
+        return self._model.retract(self._x_bar, np.vstack((self._z0, self._z)))
 
     def inputs(self) -> Array:
         """(N, 8) predicted inputs."""
@@ -431,7 +433,11 @@ class Mpc:
         self._rotors = np.zeros(4)  # the rotors' thrust at the build's time
         self._acting = np.zeros(INPUT_DIM)  # that thrust and the servo command
         self._lag = np.zeros(4)  # w_servo_cmd_minus_angle (a_cmd - a) at the build
-        self._z0 = np.zeros(NE)  # the measured deviation from x̄ at the tick
+        self._z0 = np.zeros(NE)  # the measured deviation from x̄ at the horizon's start
+        self._deviation = np.zeros(NE)  # ... and from the build's start at the tick
+        self._from = np.zeros(STATE_DIM)  # the state the build carried over the latency ...
+        self._from_rotors = np.zeros(4)  # ... and the rotors' thrust then
+        self._carry = np.eye(NE)  # the linearized flow over the latency, exp(A L)
         self._dist_built = np.zeros(DIST_DIM)  # the disturbance estimate the build used
         self._prepared: _Preparation | None = None
         self.observer = DisturbanceObserver(self.model, mpc, self.dt)
@@ -637,7 +643,7 @@ class Mpc:
         n = self.n
         status, iterations, relinearized = "invalid input", 0, False
         fault: str | None = MPC_FAILED
-        x_lin = x_start = x_meas
+        x_lin, z_start = x_meas, self._z0[:ERROR_DIM]
         used = False
         unit_q = _normalised(x_meas, target_p, target_q)
         if unit_q is not None:
@@ -649,16 +655,14 @@ class Mpc:
                     target_p, target_q, now, feedforward
                 )
                 if used:
-                    x_start, rotors = self._ahead(x_meas, self.observer.rotor_thrust, now)
-                    self._feed_back(x_start, rotors)
+                    self._feed_back(x_meas, self.observer.rotor_thrust)
                 else:
                     if not feedforward:
                         self.motion.reset()
                     if prepared is None:  # a stale preparation has already moved the target on
                         self.motion.update(target_p, target_q, now)
                     relinearized = self._build(x_meas, target_p, target_q, now)
-                    x_start = self._x_bar
-                x_lin, x_start = self._x_bar.copy(), x_start.copy()
+                x_lin, z_start = self._x_bar.copy(), self._z0[:ERROR_DIM].copy()
                 self._solver.update(self._q, self._l, self._u)
                 result = self._solver.solve()
             except (osqp.OSQPException, ValueError) as error:
@@ -679,9 +683,9 @@ class Mpc:
         if not all_finite(u):
             u, fault = self.model.hover_input(), MPC_FAILED
         plan = (
-            Plan(self.model, x_start, x_lin, plan_u, n, z, w)
+            Plan(self.model, x_lin, z_start, plan_u, n, z, w)
             if fault is None
-            else Plan(self.model, x_meas, x_meas, u, n, None, None)
+            else Plan(self.model, x_meas, z_start, u, n, None, None)
         )
         self._u_bar = u
         self.flight.sent(now, u)
@@ -706,7 +710,11 @@ class Mpc:
         The target's motion (``self.motion``) must already include target at at.
         """
         u_bar, drift = self._u_bar, self._drift
-        x_bar, rotors = self._ahead(x_bar, self.observer.rotors_at(self.flight, at), at)
+        rotors = self.observer.rotors_at(self.flight, at)
+        self._from[:] = x_bar
+        self._from_rotors[:] = rotors
+        self._z0[:] = 0.0
+        x_bar, rotors = self._ahead(x_bar, rotors, at)
         thrust = self._rotors
         thrust[:] = rotors
         self._acting[THRUST] = thrust
@@ -803,14 +811,19 @@ class Mpc:
         return predict(self.model, x, thrust, self._dist, self.flight, at)
 
     def _feed_back(self, x: Array, thrust: Array) -> None:
-        """Start the prepared QP from x, the measured state at the horizon's start, and the
-        rotors' thrust then: z_0 = x ⊟ x̄ (thrust minus the build's) enters the first
-        dynamics row as Ad z_0 and the first servo-lag term as (a_cmd - a_0); the observer's
-        newest estimate corrects Gamma c.
+        """Start the prepared QP from measured x and the rotors' thrust (the observer's): their
+        deviation from what the build started from, carried over the command latency by the
+        linearized flow (exp(A L); the identity without latency), is z_0, which enters the
+        first dynamics row as Ad z_0 and the first servo-lag term as (a_cmd - a_0); the
+        observer's newest estimate corrects Gamma c.
         """
-        z0 = self._z0
-        z0[:ERROR_DIM] = self.model.local(self._x_bar, x)
-        z0[ET] = thrust - self._rotors
+        z0, deviation = self._z0, self._deviation
+        deviation[:ERROR_DIM] = self.model.local(self._from, x)
+        np.subtract(thrust, self._from_rotors, out=deviation[ET])
+        if self.flight.latency_s == 0.0:
+            z0[:] = deviation
+        else:
+            np.dot(self._carry, deviation, out=z0)
         c_d = self._c_d + self._gamma_vw @ (self._dist - self._dist_built)
         self._l_dyn[:] = c_d
         self._u_dyn[:] = c_d
@@ -843,6 +856,8 @@ class Mpc:
         and hand them to OSQP (its KKT refactorization; the vectors go in at the tick)."""
         a_e, b_e = self._jacobians(x_bar, self._u_bar, thrust)
         self._a_d, self._gamma = discretize(a_e, self.dt)
+        if self.flight.latency_s > 0.0:
+            self._carry = expm(a_e * self.flight.latency_s)
         self._gamma_vw = self._gamma[:, _EVW]
         b_d = self._gamma @ b_e
         self._ax[self._ax_ad] = -self._a_d[self._ad_rc]
