@@ -8,7 +8,7 @@ for our MPC, the step's wander (the largest position excursion, m) and settle ti
 attitude within 2° from then on), and the valve twist's wander (m, ``valve_twist``).
 docs/brisk.md's tables come from it:
 
-    python scripts/brisk_means.py '{}' '{"max_attitude_error_rad": 0.5}'
+    python scripts/brisk_means.py '{}' authors '{"command_latency_s": 0.0}'
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 from teleopd.bench import mpc as bench
-from teleopd.config import MpcConfig, RobotConfig
+from teleopd.config import AUTHORS_MPC, MpcConfig, RobotConfig
 from teleopd.geometry import quat_error_angle, quat_from_axis_angle, quat_mul
 
 ROBOT = RobotConfig()
@@ -62,9 +62,14 @@ def valve_twist(cfg: MpcConfig) -> float:
 def main() -> None:
     """One JSON line per setting given."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("settings", nargs="+", help="JSON objects of [mpc] overrides")
+    parser.add_argument(
+        "settings",
+        nargs="+",
+        help="JSON objects of [mpc] overrides; 'authors' is the authors' NMPC settings "
+        "(teleopd.config.AUTHORS_MPC)",
+    )
     for setting in parser.parse_args().settings:
-        overrides = json.loads(setting)
+        overrides = AUTHORS_MPC if setting == "authors" else json.loads(setting)
         cfg = MpcConfig(**{"time_budget_ms": 1e9, **overrides})  # a slow tick must not count
         figures = bench.our_mpc(cfg)
         figures["step_wander_m"], figures["step_settle_s"] = step_90(cfg)

@@ -11,7 +11,7 @@ import ipaddress
 import math
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Any, Final, Literal, TypeVar
 
 from pydantic import (
     BaseModel,
@@ -478,8 +478,25 @@ class RobotConfig(Section):
         return self
 
 
+AUTHORS_MPC: Final[dict[str, float]] = {
+    "w_p_xy": 300.0,
+    "w_p_z": 400.0,
+    "w_q_xy": 300.0,
+    "w_q_z": 600.0,
+    "w_servo_cmd_minus_angle": 250.0,
+    "max_attitude_error_rad": math.pi,
+    "hold_thrust_floor_n": 0.0,
+    "low_thrust_servo_pull": 1.0,
+    "command_latency_s": 0.0,
+}
+"""The [mpc] keys whose defaults differ from the authors' NMPC, at the authors' values: the
+paper's controller is this one setting away (MpcConfig(**AUTHORS_MPC))."""
+
+
 class MpcConfig(Section):
-    """The linearized actuator-level MPC (authors' NMPC weights and limits)."""
+    """The linearized actuator-level MPC: the authors' NMPC horizon and limits; its weights
+    stiffer than theirs, the valve twist's lift on, and a 15 ms command latency predicted
+    (docs/brisk.md: the authors' weights lag a brisk hand by 5-7°)."""
 
     min_rate_hz: PositiveFloat = 100.0
     """Lowest control rate (one MPC solve and one setpoint per tick). Phase-locked, the tick
@@ -498,24 +515,25 @@ class MpcConfig(Section):
     """Prediction horizon."""
     steps: Annotated[StrictInt, Field(ge=2, le=200)] = 20
     """Shooting steps over the horizon."""
-    w_p_xy: NonNegFloat = 300.0
-    """Weight on horizontal position error."""
-    w_p_z: NonNegFloat = 400.0
-    """Weight on vertical position error."""
+    w_p_xy: NonNegFloat = 1200.0
+    """Weight on horizontal position error (4x the authors' 300)."""
+    w_p_z: NonNegFloat = 1600.0
+    """Weight on vertical position error (4x the authors' 400)."""
     w_v: NonNegFloat = 10.0
     """Weight on velocity."""
-    w_q_xy: NonNegFloat = 300.0
-    """Weight on roll and pitch error."""
-    w_q_z: NonNegFloat = 600.0
-    """Weight on yaw error."""
+    w_q_xy: NonNegFloat = 2400.0
+    """Weight on roll and pitch error (8x the authors' 300)."""
+    w_q_z: NonNegFloat = 4800.0
+    """Weight on yaw error (8x the authors' 600)."""
     w_omega: NonNegFloat = 5.0
     """Weight on body rates."""
     w_servo_angle: NonNegFloat = 2.0
     """Weight on servo angles."""
     w_thrust: NonNegFloat = 2.0
     """Weight on thrust deviation from hover."""
-    w_servo_cmd_minus_angle: NonNegFloat = 250.0
-    """Weight on servo command minus servo angle."""
+    w_servo_cmd_minus_angle: NonNegFloat = 100.0
+    """Weight on servo command minus servo angle (the authors': 250, which keeps the servos
+    from leading a turn)."""
     max_speed_m_s: PositiveFloat = 1.0
     """Soft limit on |v| (slack-penalised so the QP stays feasible)."""
     max_body_rate_rad_s: PositiveFloat = 6.0
@@ -542,27 +560,28 @@ class MpcConfig(Section):
     """Refresh the QP's dynamics once the linearization point moved this much (rad, or relative)."""
     max_position_error_m: PositiveFloat = 0.5
     """The QP sees the target at most this far away (a carrot): short solves after a target jump."""
-    max_attitude_error_rad: Annotated[float, Field(gt=0.0, le=math.pi)] = math.pi
+    max_attitude_error_rad: Annotated[float, Field(gt=0.0, le=math.pi)] = 0.5
     """The QP sees the target attitude at most this far turned away (an attitude carrot), where
     the model linearized at the measured attitude still predicts the thrust's direction; pi:
     no cap."""
-    hold_thrust_floor_n: NonNegFloat = 0.0
+    hold_thrust_floor_n: NonNegFloat = 3.0
     """A rotor whose share of the hold allocation (the thrust and servo angle the QP weighs
     against) falls below this gets the shortfall as upright force from the allocation's null
     space, the rotors pushing against each other: at attitudes like the paper's twisted valve
     its reference then turns through upright instead of through zero thrust (docs/brisk.md).
     0: the least-squares allocation (the authors')."""
-    low_thrust_servo_pull: Annotated[float, Field(ge=1.0)] = 1.0
+    low_thrust_servo_pull: Annotated[float, Field(ge=1.0)] = 40.0
     """For a rotor so lifted, the QP sees its reference servo angle this many times as far from
     the measured angle, so that it turns the servo the way the reference goes rather than the
     way its linearized attitude error points (which runs into the servo range's end). 1: as
     far as it is."""
-    command_latency_s: NonNegFloat = 0.0
+    command_latency_s: NonNegFloat = 0.015
     """Time from a control tick to its command acting on the actuators (link, flight
     controller, ESCs and servo electronics). The MPC carries its state over it under the
     commands already sent, and plans from there (teleopd.control.latency); the servo model and
-    the disturbance observer delay the commands by it too. 0: no such prediction (the
-    authors')."""
+    the disturbance observer delay the commands by it too. Set it to your link's: the default
+    is the middle of the 0-30 ms the simulated world's seeds draw, not a measurement. 0: no
+    such prediction (the authors')."""
     feedforward: bool = True
     """Track the target's own velocity and body rate (filtered differences), not rest."""
     feedforward_time_constant_s: PositiveFloat = 0.1

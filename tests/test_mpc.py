@@ -10,7 +10,7 @@ import osqp
 import pytest
 
 from teleopd.bench.mpc import ModelFlight, fly_model
-from teleopd.config import MpcConfig, RobotConfig
+from teleopd.config import AUTHORS_MPC, MpcConfig, RobotConfig
 from teleopd.control.allocation import PdController
 from teleopd.control.model import RobotModel, discretize
 from teleopd.control.mpc import TARGET_PERIOD_S, Mpc, MpcResult, TargetMotion
@@ -21,7 +21,8 @@ ROBOT = RobotConfig()
 # A generous budget keeps closed-loop runs deterministic on a busy machine; the budget itself
 # is tested on its own below.
 CFG = MpcConfig(time_budget_ms=1000.0)
-CAPPED = CFG.model_copy(update={"max_attitude_error_rad": 0.5})  # an attitude carrot
+AUTHORS = MpcConfig(time_budget_ms=1000.0, **AUTHORS_MPC)  # the paper's controller
+CAPPED = AUTHORS.model_copy(update={"max_attitude_error_rad": 0.5})  # an attitude carrot
 HOVER_THRUST = 3.04 * 9.798 / 4.0
 PITCH_90 = quat_from_axis_angle((0.0, 1.0, 0.0), 0.5 * math.pi)
 
@@ -98,9 +99,8 @@ def test_reaches_and_holds_ninety_degrees_of_pitch() -> None:
 def test_the_attitude_carrot_keeps_a_large_turn_from_wandering() -> None:
     """Beyond max_attitude_error_rad the model linearized at the measured attitude mispredicts
     the thrust's direction; with the target seen no farther than 0.5 rad, the 90° step wanders
-    less than with it seen whole (the default), and still reaches and holds the attitude."""
-    assert CFG.max_attitude_error_rad == math.pi  # the default: no cap, the paper's MPC
-    uncapped = fly(np.zeros(3), PITCH_90, 6.0)
+    less than with it seen whole (the paper's MPC), and still reaches and holds the attitude."""
+    uncapped = fly(np.zeros(3), PITCH_90, 6.0, cfg=AUTHORS)
     capped = fly(np.zeros(3), PITCH_90, 6.0, cfg=CAPPED)
     wander = [np.abs(f.states[:, :3]).max() for f in (capped, uncapped)]
     assert wander[0] < 0.9 * wander[1]
@@ -436,7 +436,7 @@ def test_the_float_written_reference_is_the_quaternion_algebra() -> None:
         np.testing.assert_allclose(hold.servo, alloc.servo, rtol=0, atol=1e-9)
 
 
-LIFTED = CFG.model_copy(update={"hold_thrust_floor_n": 3.0, "low_thrust_servo_pull": 40.0})
+LIFTED = AUTHORS.model_copy(update={"hold_thrust_floor_n": 3.0, "low_thrust_servo_pull": 40.0})
 
 
 def valve_twist(t: float) -> np.ndarray:
@@ -450,7 +450,7 @@ def test_lifted_low_rotors_carry_the_valve_twist_through_the_allocation_singular
     the MPC then stops about 15° short of the twist. With the thrust floor and the servo pull
     the reference turns those rotors through upright and the robot follows the twist."""
     errors = {}
-    for name, cfg in (("plain", CFG), ("lifted", LIFTED)):
+    for name, cfg in (("plain", AUTHORS), ("lifted", LIFTED)):
         flight = fly(np.zeros(3), valve_twist, 12.0, cfg=cfg)
         errors[name] = angles_deg(flight, valve_twist(12.0))
         assert np.abs(flight.states[500:, :3]).max() < 0.1  # holds its place while turning
@@ -458,21 +458,17 @@ def test_lifted_low_rotors_carry_the_valve_twist_through_the_allocation_singular
     assert errors["lifted"][-1] < 2.0
 
 
-STIFF = CFG.model_copy(
-    update={"w_p_xy": 1200.0, "w_p_z": 1600.0, "w_q_xy": 2400.0, "w_q_z": 4800.0}
-)
-"""Four times the authors' position weights and eight times their attitude weights."""
-
-
-@pytest.mark.parametrize(("cfg", "latency_ticks"), [(STIFF, 5), (CFG, 8)])
+@pytest.mark.parametrize(("cfg", "latency_ticks"), [(CFG, 5), (AUTHORS, 8)])
 def test_predicting_over_the_latency_keeps_a_step_damped(
     cfg: MpcConfig, latency_ticks: int
 ) -> None:
     # Carried over the latency, the loop flies as it does without one; blind, 50 ms rang at
-    # stiff weights (5° after 2 s) and 80 ms overturned the robot at the authors'.
+    # the default weights (5° after 2 s) and 80 ms overturned the robot at the authors'.
     predicted = cfg.model_copy(update={"command_latency_s": 0.01 * latency_ticks})
     angles, errors = _late_step(predicted, latency_ticks)
     assert max(angles) < 10.0 and max(angles[200:]) < 0.5
     assert np.abs(errors[300:]).max() < 0.01
-    blind_angles, blind_errors = _late_step(cfg, latency_ticks)
+    blind_angles, blind_errors = _late_step(
+        cfg.model_copy(update={"command_latency_s": 0.0}), latency_ticks
+    )
     assert max(blind_angles[200:]) > 0.5 or np.abs(blind_errors[300:]).max() > 0.01
