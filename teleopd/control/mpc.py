@@ -651,8 +651,12 @@ class Mpc:
             try:
                 self.observer.update(x_meas, self.flight, now)  # also the rotors' thrust at now
                 self.flight.forget(now)
-                used = prepared is not None and prepared.matches(
-                    target_p, target_q, now, feedforward
+                used = (
+                    prepared is not None
+                    and prepared.matches(target_p, target_q, now, feedforward)
+                    and not self._moved(
+                        self._from, self._from_rotors, x_meas, self.observer.rotor_thrust
+                    )
                 )
                 if used:
                     self._feed_back(x_meas, self.observer.rotor_thrust)
@@ -833,20 +837,22 @@ class Mpc:
         self._q_w[0, 4:] = self._lag - self._wc * z0[ES]
 
     def _stale(self, x_bar: Array, thrust: Array) -> bool:
-        """True if the linearization point moved past relinearize_tolerance since the refresh.
+        """True if the linearization point moved past relinearize_tolerance since the refresh."""
+        return not self._fresh or self._moved(self._lin, self._lin_thrust, x_bar, thrust)
+
+    def _moved(self, x_a: Array, thrust_a: Array, x_b: Array, thrust_b: Array) -> bool:
+        """True if state and rotors' thrust b are past relinearize_tolerance from a.
 
         The measures are radians of attitude and of any servo, any thrust change relative to
         the hover thrust, and any body-rate change times the step: each is roughly the relative
-        change it makes in Ad and Bd.
+        change it makes in Ad and Bd, and past it the linear model around a no longer holds.
         """
-        if not self._fresh:
-            return True
-        tx, ty, tz = attitude_error(self._lin[Q], x_bar[Q]).tolist()
-        change = np.abs(x_bar - self._lin).tolist()  # one call, not three (performance.md#mpc)
+        tx, ty, tz = attitude_error(x_a[Q], x_b[Q]).tolist()
+        change = np.abs(x_b - x_a).tolist()  # one call, not three (performance.md#mpc)
         moved = max(
             math.sqrt(tx * tx + ty * ty + tz * tz),
             max(change[S]),
-            max(np.abs(thrust - self._lin_thrust).tolist()) / self._thrust_scale,
+            max(np.abs(thrust_b - thrust_a).tolist()) / self._thrust_scale,
             max(change[W]) * self.dt,
         )
         return moved > self.cfg.relinearize_tolerance
