@@ -557,7 +557,8 @@ class MpcConfig(Section):
     max_disturbance_angular_accel_rad_s2: PositiveFloat = 20.0
     """Clamp on each component of the estimated body angular acceleration disturbance."""
     relinearize_tolerance: PositiveFloat = 0.02
-    """Refresh the QP's dynamics once the linearization point moved this much (rad, or relative)."""
+    """Refresh the QP's dynamics once the linearization point moved this much (rad, or relative);
+    a tick measured this far from the state its preparation started from builds its own QP."""
     max_position_error_m: PositiveFloat = 0.5
     """The QP sees the target at most this far away (a carrot): short solves after a target jump."""
     max_attitude_error_rad: Annotated[float, Field(gt=0.0, le=math.pi)] = 0.5

@@ -38,8 +38,10 @@ predicts for the tick's time; the tick (``step``) then starts it from the measur
 x ⊟ x̄ entering the first dynamics row as Ad z_0 (all other data is relative to x̄ and stays
 exact), and solves. That takes the build (about half of a step) off the path from a mocap frame
 to its setpoint. A tick without a matching preparation builds around its own measurement, as
-before. The disturbance observer still takes each tick's measurement before its solve, and the
-change of its estimate since the build corrects the affine term; only the reference input
+before, and so does one measured farther than ``relinearize_tolerance`` from the state its
+preparation started from, where the linear step from there no longer holds. The disturbance
+observer still takes each tick's measurement before its solve, and the change of its estimate
+since the build corrects the affine term; only the reference input
 (``hold_input``) uses the build's estimate.
 
 Offset-free: a disturbance observer (``DisturbanceObserver``) low-passes the acceleration
@@ -625,7 +627,8 @@ class Mpc:
         """Command for measured state x (17) to track target_p (3) world and target_q (4) at now.
 
         A matching preparation (``prepare``) leaves only the measured deviation to add and the
-        QP to solve; otherwise the whole QP is built here around x.
+        QP to solve; otherwise, or if x strayed past relinearize_tolerance from the state the
+        preparation started from, the whole QP is built here around x.
         overrun True judges this tick over its time budget whatever the solve took (it solves
         as always, then the fallback flies): a replay repeats the daemon clock's verdict so.
         feedforward False treats the target as at rest this tick: for targets defined relative
