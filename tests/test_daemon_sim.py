@@ -129,12 +129,14 @@ def test_daemon_flies_the_world_in_operation_mode(
     assert float(locks[-1][2]) == pytest.approx(control_hz, rel=0.02)
     stats = json.loads((tmp_path / "daemon-stats.json").read_text())
     records = load_session(tmp_path / FLIGHT_LOGS).records
-    # Every tick that ran on the time its QP was prepared for started from that preparation.
-    # How many ran on time is the host's jitter (93-99 % on a quiet VM, 84 % in a loaded CI
-    # run); half only catches preparations made for times off the tick grid. Lockstep, with no
-    # jitter, checks that every tick is on it (test_lockstep).
+    # Every tick that ran on the time its QP was prepared for started from that preparation,
+    # but for the rare one measured past relinearize_tolerance from it, which builds its own
+    # (lockstep counts them exactly: 2 of 2160 in its seeded flight, test_lockstep). How many
+    # ran on time is the host's jitter (93-99 % on a quiet VM, 84 % in a loaded CI run); half
+    # only catches preparations made for times off the tick grid.
     on_time, prepared_before = ticks_on_their_prepared_time(records)
-    assert stats["prepared_setpoints"] == on_time >= 0.5 * prepared_before > 0
+    assert 0 <= on_time - stats["prepared_setpoints"] <= 0.01 * on_time
+    assert on_time >= 0.5 * prepared_before > 0
     # The control tick runs the mode tick on its own 50 Hz deadlines: in the first control tick
     # at or after each, so each interval is 20 ms give or take one control period.
     ticks = np.array([r["now"] for r in records if r["kind"] == "tick"])

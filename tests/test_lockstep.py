@@ -10,10 +10,12 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from teleopd.cli import main
 from teleopd.config import load_config, load_world
+from teleopd.control.mpc import Mpc
 from teleopd.pilot import ActuatorSetpoint, Pilot
 from teleopd.recording import Record, Session, load_session
 from teleopd.replay import compare, pilot_calls, replay
@@ -91,19 +93,33 @@ def test_a_lockstep_flight_replays_to_the_bit(twice: tuple[Path, Path]) -> None:
     assert report.commands.rows > 2000
 
 
-def test_every_tick_on_a_jitter_free_clock_uses_its_preparation(twice: tuple[Path, Path]) -> None:
+def test_every_tick_on_a_jitter_free_clock_uses_its_preparation(
+    twice: tuple[Path, Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Each control tick runs at the time the one before prepared its QP for (the phase lock's
     expected frame arrival), and so starts from that preparation: the whole tick's build is
-    off the path from frame to setpoint. The real-time test checks the same on the ticks the
-    host let run on time (test_daemon_sim)."""
+    off the path from frame to setpoint. The exception is a tick measured past
+    relinearize_tolerance from the state its preparation started from, which builds its own;
+    the estimator's prediction is rarely that far off. The real-time test checks the same on
+    the ticks the host let run on time (test_daemon_sim)."""
     session = load_session(twice[0] / FLIGHT_LOGS)
     on_time, prepared_before = ticks_on_their_prepared_time(session.records)
     assert on_time == prepared_before > 2000
+    strayed: list[bool] = []
+    check = Mpc._strayed
+
+    def counted(mpc: Mpc, x: np.ndarray, thrust: np.ndarray) -> bool:
+        strayed.append(check(mpc, x, thrust))
+        return strayed[-1]
+
+    monkeypatch.setattr(Mpc, "_strayed", counted)
     pilot = Pilot(session.config, mpc_time_budget=False)
     results = [(kind, call()) for kind, call in pilot_calls(session, pilot)]
     setpoints = [setpoint for kind, setpoint in results if kind == "control"]
     actuators = [s for s in setpoints if isinstance(s, ActuatorSetpoint)]
-    assert sum(s.mpc_prepared for s in actuators) == len(actuators) == on_time
+    assert len(actuators) == on_time
+    assert sum(s.mpc_prepared for s in actuators) == on_time - sum(strayed)
+    assert sum(strayed) <= 0.01 * on_time  # 2 of 2160 here: body rates 0.7-1 rad/s off
 
 
 def test_the_daemon_links_ran_on_the_virtual_network(twice: tuple[Path, Path]) -> None:

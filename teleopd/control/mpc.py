@@ -657,9 +657,7 @@ class Mpc:
                 used = (
                     prepared is not None
                     and prepared.matches(target_p, target_q, now, feedforward)
-                    and not self._moved(
-                        self._from, self._from_rotors, x_meas, self.observer.rotor_thrust
-                    )
+                    and not self._strayed(x_meas, self.observer.rotor_thrust)
                 )
                 if used:
                     self._feed_back(x_meas, self.observer.rotor_thrust)
@@ -842,6 +840,11 @@ class Mpc:
     def _stale(self, x_bar: Array, thrust: Array) -> bool:
         """True if the linearization point moved past relinearize_tolerance since the refresh."""
         return not self._fresh or self._moved(self._lin, self._lin_thrust, x_bar, thrust)
+
+    def _strayed(self, x: Array, thrust: Array) -> bool:
+        """True if measured x and the rotors' thrust are past relinearize_tolerance from the
+        state the preparation started from: the tick then builds its own QP."""
+        return self._moved(self._from, self._from_rotors, x, thrust)
 
     def _moved(self, x_a: Array, thrust_a: Array, x_b: Array, thrust_b: Array) -> bool:
         """True if state and rotors' thrust b are past relinearize_tolerance from a.
