@@ -46,7 +46,7 @@ from protocol.telemetry import (
 from teleopd.config import Config
 from teleopd.control.airframe import Array
 from teleopd.control.allocation import PdController
-from teleopd.control.latency import InFlight, lagged
+from teleopd.control.latency import InFlight
 from teleopd.control.mpc import Mpc
 from teleopd.core import Body, Core, PoseSample, TickResult
 from teleopd.estimation import Estimator, State
@@ -132,12 +132,9 @@ class ServoModel:
 
     def angles_at(self, at: float) -> Array:
         """The angles at at (a new array) without advancing the model."""
-        angles = self.angles.copy()
         if self._t is None or at <= self._t:
-            return angles
-        for duration, command in self._flight.segments(self._t, at):
-            angles = lagged(angles, command, duration, self._tau)
-        return angles
+            return self.angles.copy()
+        return self._flight.lag(self.angles, self._t, at, self._tau)
 
     def command(self, servo: Array, now: float) -> None:
         """Remember the command sent at now."""

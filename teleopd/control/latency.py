@@ -26,9 +26,8 @@ class InFlight:
     def __init__(self, latency_s: float, initial: Array) -> None:
         """A history in which `initial` has always acted."""
         self.latency_s = latency_s
-        self._initial = np.array(initial, dtype=float)
         self._sent: deque[tuple[float, Array]] = deque()
-        self._acting = self._initial.copy()  # the command acting before the first kept one
+        self._acting = np.array(initial, dtype=float)  # acting before the first kept one
 
     def reset(self, initial: Array) -> None:
         """Forget every command: `initial` acts from now on."""
@@ -68,6 +67,21 @@ class InFlight:
             at, acting = begins, command
         pieces.append((end - at, acting))
         return pieces
+
+    def lag(
+        self,
+        value: Array,
+        start: float,
+        end: float,
+        time_constant_s: float,
+        entries: slice = slice(None),
+    ) -> Array:
+        """A first-order lag's output at end (a new array), from value at start, driven by
+        these entries of the commands acting in between."""
+        out: Array = value.copy()
+        for duration, command in self.segments(start, end):
+            out = lagged(out, command[entries], duration, time_constant_s)
+        return out
 
     def forget(self, before: float) -> None:
         """Drop what no query from `before` on needs: the commands that stopped acting by then."""

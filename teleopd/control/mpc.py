@@ -65,7 +65,7 @@ from protocol.telemetry import MPC_FAILED, MPC_OVERRUN
 from teleopd.config import ModesConfig, MpcConfig, RobotConfig
 from teleopd.control.airframe import Array
 from teleopd.control.allocation import Allocation, Allocator, PdController
-from teleopd.control.latency import InFlight, lagged, predict
+from teleopd.control.latency import InFlight, predict
 from teleopd.control.model import (
     DIST_DIM,
     ERROR_DIM,
@@ -271,11 +271,7 @@ class DisturbanceObserver:
         last = self._now
         if last is None or not 0.0 <= now - last <= self._dt:
             return flight.acting(now)[THRUST].copy()
-        thrust: Array = self._u[THRUST].copy()
-        tau = self.model.airframe.rotor_tau
-        for duration, command in flight.segments(last, now):
-            thrust = lagged(thrust, command[THRUST], duration, tau)
-        return thrust
+        return flight.lag(self._u[THRUST], last, now, self.model.airframe.rotor_tau, THRUST)
 
     def update(self, x: Array, flight: InFlight, now: float) -> None:
         """Advance the rotors under the commands (8) in flight to now, then fold the residual
@@ -825,10 +821,7 @@ class Mpc:
         z0, deviation = self._z0, self._deviation
         deviation[:ERROR_DIM] = self.model.local(self._from, x)
         np.subtract(thrust, self._from_rotors, out=deviation[ET])
-        if self.flight.latency_s == 0.0:
-            z0[:] = deviation
-        else:
-            np.dot(self._carry, deviation, out=z0)
+        np.dot(self._carry, deviation, out=z0)  # the identity carries exactly
         c_d = self._c_d + self._gamma_vw @ (self._dist - self._dist_built)
         self._l_dyn[:] = c_d
         self._u_dyn[:] = c_d
