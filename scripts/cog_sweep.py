@@ -9,7 +9,7 @@ position hold (`[plant] start`). Prints one table row per plant: the mode sequen
 or not), whether the fork docked, its closest approach to the valve, and the Operation RMSE.
 
     .venv/bin/python scripts/cog_sweep.py --out runs/cog-sweep [--only 0 8] [--mocap-pivot X Y Z]
-        [--realtime]
+        [--pivot-known] [--realtime]
 """
 
 from __future__ import annotations
@@ -45,17 +45,22 @@ def fly(
     folder: Path,
     mocap_pivot_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
     realtime: bool = False,
+    pivot_known: bool = False,
 ) -> dict[str, Any]:
-    """One flight of the paper's session on a plant with this CoG (and mocap pivot), in
-    lockstep or in real time."""
+    """One flight of the paper's session on a plant with this CoG (and mocap pivot, which the
+    daemon is told if pivot_known), in lockstep or in real time."""
     folder.mkdir(parents=True, exist_ok=True)
     paper = scenario("paper_experiment")
     plant = PlantConfig(cog_offset_m=cog_offset_m, mocap_pivot_m=mocap_pivot_m)
+    config = loopback_config()
+    if pivot_known:
+        robot = config.robot.model_copy(update={"mocap_pivot_m": mocap_pivot_m})
+        config = config.model_copy(update={"robot": robot})
     if not realtime:
-        return dict(lockstep.fly(loopback_config(), paper, folder, paper.duration_s, plant=plant))
+        return dict(lockstep.fly(config, paper, folder, paper.duration_s, plant=plant))
     return asyncio.run(
         simulate(
-            loopback_config(),
+            config,
             paper,
             folder,
             paper.duration_s,
@@ -111,6 +116,11 @@ def main(argv: list[str] | None = None) -> int:
         help="the mocap pivot's offset from the body origin, body frame, m (default: none)",
     )
     parser.add_argument(
+        "--pivot-known",
+        action="store_true",
+        help="tell the daemon the pivot ([robot] mocap_pivot_m; default: it flies the pivot)",
+    )
+    parser.add_argument(
         "--realtime",
         action="store_true",
         help="fly in real time with `teleopd run` as its own process (default: lockstep)",
@@ -122,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     failed = 0
     for index in picks:
         offset = OFFSETS_M[index]
-        summary = fly(offset, args.out / f"cog-{index}", pivot, args.realtime)
+        summary = fly(offset, args.out / f"cog-{index}", pivot, args.realtime, args.pivot_known)
         (args.out / f"cog-{index}" / "offset.json").write_text(json.dumps(offset) + "\n")
         print(row(offset, summary), flush=True)
         failed += not summary["completed"]

@@ -459,6 +459,12 @@ class RobotConfig(Section):
     """Upper tilt-servo limit."""
     end_effector_offset_m: Vec3 = (0.0, 0.0, 0.2)
     """The fork's tool point in the body frame (mounted on top of the robot)."""
+    mocap_pivot_m: Vec3 = (0.0, 0.0, 0.0)
+    """Where the robot's rigid body pivot (the point Motive streams; by default its markers'
+    centroid) sits relative to the body origin (the centre of gravity the model assumes), body
+    frame. teleopd moves each streamed robot pose back to the body origin; zero, the paper's
+    assumption, flies the pivot as the centre of gravity. Measure it, or move the pivot onto the
+    centre of gravity in Motive."""
 
     @field_validator("rotor_spin")
     @classmethod

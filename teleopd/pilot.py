@@ -50,6 +50,7 @@ from teleopd.control.latency import InFlight
 from teleopd.control.mpc import Mpc
 from teleopd.core import Body, Core, PoseSample, TickResult
 from teleopd.estimation import Estimator, State
+from teleopd.geometry import rotate_f
 from teleopd.last_resort import ARMED, LastResort, LastResortStep
 from teleopd.outputs import output_profile
 from teleopd.safety import level_attitude
@@ -159,6 +160,8 @@ class Pilot:
         self.mpc = Mpc(config.robot, mpc_config, 1.0 / config.modes.rate_hz) if actuators else None
         self.fallback = PdController(config.robot, config.fallback)
         self.servos = ServoModel(config.robot.servo_time_constant_s, config.mpc.command_latency_s)
+        pivot = config.robot.mocap_pivot_m
+        self._pivot = pivot if any(pivot) else None  # None: Motive streams the body origin
         self.last_tick: TickResult | None = None
         self.last_setpoint: Setpoint | None = None
         self.last_state: State | None = None
@@ -169,11 +172,16 @@ class Pilot:
         self._control_faults: tuple[str, ...] = ()
 
     def on_mocap(self, now: float, bodies: Mapping[Body, PoseSample]) -> None:
-        """One mocap frame's world poses: all go to the core, the robot's to the estimator."""
+        """One mocap frame's world poses: all go to the core, the robot's to the estimator, moved
+        from its rigid body's pivot to the body origin ([robot] mocap_pivot_m); the journal keeps
+        them as Motive streamed them."""
         if self.journal is not None:
             self.journal.mocap(now, bodies)
-        self.core.on_mocap(now, bodies)
         robot = bodies.get("robot")
+        if robot is not None and robot.valid and self._pivot is not None:
+            robot = at_body_origin(robot, self._pivot)
+            bodies = {**bodies, "robot": robot}
+        self.core.on_mocap(now, bodies)
         if robot is not None and robot.valid:
             self.estimator.on_mocap(robot.t, robot.p, robot.q)
 
@@ -389,3 +397,12 @@ def _vec3(v: Array | None) -> tuple[float, float, float] | None:
 def _vec4(v: Array | None) -> tuple[float, float, float, float] | None:
     """A quaternion for telemetry (None stays None)."""
     return None if v is None else (float(v[0]), float(v[1]), float(v[2]), float(v[3]))
+
+
+def at_body_origin(sample: PoseSample, pivot_m: Sequence[float]) -> PoseSample:
+    """The pose of the body origin from a tracked sample of the point pivot_m (body frame) on
+    the same rigid body: p - R(q) pivot_m, the attitude unchanged."""
+    px, py, pz = sample.p.tolist()
+    ox, oy, oz = rotate_f(sample.q.tolist(), pivot_m)
+    origin = np.array((px - ox, py - oy, pz - oz))
+    return PoseSample(origin, sample.q, sample.valid, sample.t)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from unittest.mock import MagicMock
+
 import numpy as np
 import pytest
 
@@ -13,10 +15,10 @@ from protocol.mavlink import (
     MavlinkCodec,
 )
 from protocol.telemetry import BLIND_LEVEL_HOVER, FC_HEARTBEAT_LOST
-from teleopd.config import Config, MavlinkConfig, TelemetryConfig
+from teleopd.config import Config, MavlinkConfig, RobotConfig, TelemetryConfig
 from teleopd.control.allocation import yaw_only
 from teleopd.core import EngageRefused, PoseSample, TickResult
-from teleopd.geometry import euler_to_quat
+from teleopd.geometry import euler_to_quat, quat_to_matrix
 from teleopd.gestures import flexion_showing
 from teleopd.pilot import ActuatorSetpoint, Pilot, PoseSetpoint
 
@@ -138,3 +140,30 @@ def test_status_carries_the_robots_identity_from_its_config() -> None:
     assert (status.system_id, status.robot_name) == (42, "valve-bot")
     unnamed = Pilot(Config(mavlink=MavlinkConfig(system_id=7, profile="pose"))).status(0.0, {})
     assert (unnamed.system_id, unnamed.robot_name) == (7, "robot 7")
+
+
+def test_the_robots_pose_is_moved_from_its_mocap_pivot_to_the_body_origin() -> None:
+    """[robot] mocap_pivot_m: Motive streams the pivot, the core and the estimator get the body
+    origin (the pivot's position less the offset turned into the world), the journal the pivot;
+    the other bodies are untouched."""
+    pivot_m = np.array([0.04, -0.02, 0.08])
+    told = Config(robot=RobotConfig(mocap_pivot_m=tuple(pivot_m)))
+    origin = np.array([1.0, 2.0, 1.5])
+    q = euler_to_quat(0.3, -0.2, 1.2)
+    streamed = origin + quat_to_matrix(q) @ pivot_m
+    for config, expected in ((told, origin), (CONFIG, streamed)):
+        journal = MagicMock()
+        pilot = Pilot(config, journal=journal)
+        for k in range(20):
+            t = 0.01 * k
+            hand = PoseSample(np.array([-2.0, 0.0, 1.3]), LEVEL, True, t)
+            pilot.on_mocap(t, {"robot": PoseSample(streamed, q, True, t), "hand": hand})
+        robot = pilot.core.last_pose("robot")
+        assert robot is not None
+        np.testing.assert_allclose(robot.p, expected, atol=1e-12)
+        np.testing.assert_allclose(robot.q, q, atol=0.0)
+        np.testing.assert_allclose(pilot.estimator.predict(0.19).p, expected, atol=1e-6)
+        hand_seen = pilot.core.last_pose("hand")
+        assert hand_seen is not None
+        np.testing.assert_allclose(hand_seen.p, [-2.0, 0.0, 1.3], atol=0.0)
+        np.testing.assert_allclose(journal.mocap.call_args.args[1]["robot"].p, streamed, atol=0.0)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from teleopd.config import MpcConfig, PlantConfig, RobotConfig
 from teleopd.control.allocation import PdController
 from teleopd.control.mpc import Mpc
 from teleopd.geometry import IDENTITY_Q, quat_error_angle, quat_from_axis_angle, quat_to_matrix
+from teleopd.sim import lockstep
 from teleopd.sim.flight_controller import OwnLoop, SimFlightController
 from teleopd.sim.loopback import loopback_config, scenario
 from teleopd.sim.plant import Plant
@@ -112,7 +114,8 @@ BUMPLESS_M, BUMPLESS_DEG = 0.001, 0.1
 UNKNOWN_COG_M_PER_M, UNKNOWN_COG_DEG_PER_M = 5.0, 500.0
 """A horizontal CoG offset c the MPC does not know: its first command is the nominal hover,
 without the trim torque m g c, until its disturbance observer (0.1 s) has learnt it; the robot
-tips and drifts (measured 3.3 cm and 3.7° per cm, the same from four equal thrusts). Bound:
+tips and drifts (measured 1.9 cm and 3.6° per cm at the defaults, 3.3 cm and 3.7° at the
+authors' settings, about the same from four equal thrusts; docs/cog_sweep.md). Bound:
 5 cm and 5° per cm. A bumpless takeover there needs the daemon to start with the trim."""
 
 
@@ -218,3 +221,30 @@ def test_the_mpc_flies_the_mocap_pivot_onto_its_target() -> None:
     settled = (flight.t >= start + HOLD_SETTLE_S) & (flight.t < end)
     error = np.linalg.norm(pivot[settled] - flight.target_p[settled], axis=1)
     assert float(error.max()) < 0.005, float(error.max())
+
+
+def _operation_follow(folder: Path, told_pivot_m: tuple[float, float, float] | None) -> Any:
+    """operation_follow in lockstep on the default config; the plant's pivot at PIVOT_M (and
+    the daemon told it) if told_pivot_m, else none."""
+    config = loopback_config()
+    plant = PlantConfig()
+    if told_pivot_m is not None:
+        robot = config.robot.model_copy(update={"mocap_pivot_m": told_pivot_m})
+        config = config.model_copy(update={"robot": robot})
+        plant = PlantConfig(mocap_pivot_m=told_pivot_m)
+    follow = scenario("operation_follow")
+    return lockstep.fly(config, follow, folder, follow.duration_s, plant=plant)
+
+
+def test_a_pivot_the_daemon_is_told_flies_the_body_origin_as_without_one(tmp_path: Path) -> None:
+    """[robot] mocap_pivot_m set to the plant's pivot: the daemon moves the streamed pose to the
+    body origin, so the flight is the one without a pivot (Operation RMSE within NatNet's
+    float32 positions); untold, the body origin sits off the target by the offset (measured
+    30 and 80 mm RMSE in y and z for a pivot 3 cm to the side and 8 cm up)."""
+    pivot_m = (0.0, 0.03, 0.08)
+    plain = _operation_follow(tmp_path / "plain", None)
+    told = _operation_follow(tmp_path / "told", pivot_m)
+    assert told["modes"] == plain["modes"] == ["operation", "idle"]
+    (plain_rmse,), (told_rmse,) = plain["rmse"], told["rmse"]
+    np.testing.assert_allclose(told_rmse["position_m"], plain_rmse["position_m"], atol=1e-5)
+    np.testing.assert_allclose(told_rmse["attitude_deg"], plain_rmse["attitude_deg"], atol=1e-3)
