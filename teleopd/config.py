@@ -558,6 +558,11 @@ class MpcConfig(Section):
     """OSQP iteration cap; a QP not solved within it is not used (fallback, mpc_failed)."""
     disturbance_time_constant_s: PositiveFloat = 0.1
     """Low-pass time constant of the disturbance observer (offset-free tracking)."""
+    disturbance_torque: Literal["off_centre", "body"] = "off_centre"
+    """What the observer takes its torque residual for: "off_centre", the rotors' force acting
+    at an unknown offset from the body origin (a centre of gravity off centre: the torque turns
+    with the force as the robot turns; teleopd.control.off_centre), or "body", one constant
+    body-frame torque, which a 90 degree turn makes wrong until the observer has relearnt it."""
     max_disturbance_accel_m_s2: PositiveFloat = 5.0
     """Clamp on each component of the estimated world linear acceleration disturbance."""
     max_disturbance_angular_accel_rad_s2: PositiveFloat = 20.0

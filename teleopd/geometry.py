@@ -57,9 +57,14 @@ def clip_floats(values: list[float], low: float, high: float) -> list[float]:
 
 def cross3(a: Array, b: Array) -> Array:
     """a × b of two 3-vectors in Python floats: a tenth of np.cross's time at this size."""
-    a0, a1, a2 = a.tolist()
-    b0, b1, b2 = b.tolist()
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+    return np.array(cross_f(a.tolist(), b.tolist()))
+
+
+def cross_f(a: Sequence[float], b: Sequence[float]) -> Vec3f:
+    """a × b on Python floats."""
+    a0, a1, a2 = a
+    b0, b1, b2 = b
+    return (a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0)
 
 
 def all_finite(v: ArrayLike) -> bool:

@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from teleopd.bench import mpc as bench
+from teleopd.config import MpcConfig, RobotConfig
+from teleopd.control.mpc import Mpc
 from teleopd.geometry import IDENTITY_Q, quat_error_angle
 
 pytest.importorskip("casadi")
@@ -116,3 +118,21 @@ def test_the_brisk_figures_are_the_largest_per_axis_rmse() -> None:
     figures = bench.brisk(flight, scenario, "disturbed_")
     assert figures["disturbed_brisk_rmse_p_m"] == pytest.approx(0.03)
     assert figures["disturbed_brisk_rmse_att_deg"] == pytest.approx(1.5)
+
+
+@pytest.mark.flight  # flies the MuJoCo plant under the MPC
+def test_a_ninety_degree_pitch_with_the_cog_off_centre_settles_within_the_goal() -> None:
+    """The disturbed plant's CoG, 2 cm off centre: each 90° turn settles within 2° in 1.5 s
+    (issue 15's goal) with the observer's torque kept as an offset ([mpc] disturbance_torque
+    "off_centre"; measured 1.36-1.39 s), not with one body torque ("body", 1.54-1.71 s: the
+    level hover's torque is wrong once pitched, and relearnt)."""
+    robot = RobotConfig()
+    cog = bench.NOMINAL.model_copy(update={"cog_offset_m": bench.DISTURBED.cog_offset_m})
+    settle = {}
+    for torque in ("off_centre", "body"):
+        mpc_config = MpcConfig(time_budget_ms=1e9, disturbance_torque=torque)
+        controller = bench.mpc_controller(Mpc(robot, mpc_config))
+        latency = mpc_config.command_latency_s
+        flight = bench.fly(controller, bench.FULL, cog, robot, command_latency_s=latency)
+        settle[torque] = bench.turn_settle(flight, bench.FULL.turns())
+    assert settle["off_centre"] <= 1.5 < settle["body"], settle

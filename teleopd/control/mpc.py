@@ -86,6 +86,7 @@ from teleopd.control.model import (
     discretize,
     expm,
 )
+from teleopd.control.off_centre import OffCentreTorque
 from teleopd.control.qp import TIME_LIMIT_VAL, QpSolver
 from teleopd.geometry import all_finite, quat_mul_f, rotate_f
 
@@ -236,7 +237,9 @@ class DisturbanceObserver:
     tracking error, the estimate converges with tau whatever the controller does, so tau only
     trades noise against how long a new force shows as a position error. After a gap longer
     than one prediction step the last command may not have flown: no update, and the rotors
-    are taken to have settled.
+    are taken to have settled. The angular part is kept, by default, as the rotors' force
+    acting off the body origin (teleopd.control.off_centre), so a centre of gravity's torque
+    turns with the robot; [mpc] disturbance_torque "body" keeps it as one body-frame torque.
     """
 
     def __init__(self, model: RobotModel, cfg: MpcConfig, dt: float) -> None:
@@ -254,10 +257,17 @@ class DisturbanceObserver:
         self.rotor_thrust = self._u[THRUST]  # a view: the rotors' thrust (4) at the last sample
         self.rates = np.zeros(STATE_DIM)  # the model's x-dot at the last sample, that thrust
         self._now: float | None = None
+        self._off_centre = (
+            OffCentreTorque(model.mass * model.gravity, (model.inertia * self._max[3:]).tolist())
+            if cfg.disturbance_torque == "off_centre"
+            else None
+        )  # None: one body-frame torque
 
     def reset(self) -> None:
         """Forget the estimate and the last sample."""
         self.estimate[:] = 0.0
+        if self._off_centre is not None:
+            self._off_centre.reset()
         self._now = None
 
     def skip(self) -> None:
@@ -282,11 +292,22 @@ class DisturbanceObserver:
         self._u[SERVO_CMD] = flight.acting(now)[SERVO_CMD]
         start = self.rates[_VW]  # this interval's start is the last one's end
         self.rates = self.model.dynamics(x, self._u)
+        estimate, off_centre = self.estimate, self._off_centre
+        force = [] if off_centre is None else self.model.wrench(self._u[THRUST], x[S])[:3].tolist()
         if interval:
             sample = (x[_VW] - self._x[_VW]) / h - 0.5 * (start + self.rates[_VW])
-            self.estimate += h / (self._tau + h) * (sample - self.estimate)
-            np.maximum(self.estimate, self._min, out=self.estimate)  # np.clip's, in a third
-            np.minimum(self.estimate, self._max, out=self.estimate)
+            gain = h / (self._tau + h)
+            if off_centre is None:
+                estimate += gain * (sample - estimate)
+            else:
+                estimate[:3] += gain * (sample[:3] - estimate[:3])
+                off_centre.update((self.model.inertia * sample[3:]).tolist(), force, gain)
+        if off_centre is not None:
+            estimate[3:] = off_centre.torque(force)  # at this force, even without a new sample
+            estimate[3:] /= self.model.inertia
+        if interval or off_centre is not None:
+            np.maximum(estimate, self._min, out=estimate)  # np.clip's, in a third
+            np.minimum(estimate, self._max, out=estimate)
         self._now = now
         self._x[:] = x
 
