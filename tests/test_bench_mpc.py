@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from teleopd.bench import mpc as bench
-from teleopd.config import MpcConfig, RobotConfig
-from teleopd.control.mpc import Mpc
+from teleopd.config import MpcConfig
 from teleopd.geometry import IDENTITY_Q, quat_error_angle
 
 pytest.importorskip("casadi")
@@ -126,13 +125,10 @@ def test_a_ninety_degree_pitch_with_the_cog_off_centre_settles_within_the_goal()
     (issue 15's goal) with the observer's torque kept as an offset ([mpc] disturbance_torque
     "off_centre"; measured 1.36-1.39 s), not with one body torque ("body", 1.54-1.71 s: the
     level hover's torque is wrong once pitched, and relearnt)."""
-    robot = RobotConfig()
     cog = bench.NOMINAL.model_copy(update={"cog_offset_m": bench.DISTURBED.cog_offset_m})
     settle = {}
     for torque in ("off_centre", "body"):
         mpc_config = MpcConfig(time_budget_ms=1e9, disturbance_torque=torque)
-        controller = bench.mpc_controller(Mpc(robot, mpc_config))
-        latency = mpc_config.command_latency_s
-        flight = bench.fly(controller, bench.FULL, cog, robot, command_latency_s=latency)
+        flight = bench.fly_mpc(mpc_config, bench.FULL, cog)
         settle[torque] = bench.turn_settle(flight, bench.FULL.turns())
     assert settle["off_centre"] <= 1.5 < settle["body"], settle

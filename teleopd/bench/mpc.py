@@ -349,6 +349,14 @@ def mpc_controller(mpc: Mpc) -> Controller:
     return step
 
 
+def fly_mpc(mpc_config: MpcConfig, scenario: Scenario, plant: PlantConfig) -> Flight:
+    """A fresh MPC of this setting flies the scenario on a plant with these options (the
+    nominal robot), its servo model delayed by the latency the setting predicts."""
+    robot = RobotConfig()
+    controller = mpc_controller(Mpc(robot, mpc_config))
+    return fly(controller, scenario, plant, robot, command_latency_s=mpc_config.command_latency_s)
+
+
 def pd_controller(pd: PdController) -> Controller:
     """The cascaded PD with static allocation as a Controller (step time not measured)."""
 
@@ -418,12 +426,10 @@ def our_mpc(mpc_config: MpcConfig, quick: bool = False) -> dict[str, float]:
     long each 90° turn takes to settle (``scripts/brisk_means.py`` compares settings by them)."""
     scenario = QUICK if quick else FULL
     brisk_scenario = QUICK_BRISK if quick else BRISK
-    robot = RobotConfig()
 
     def ours(plant: PlantConfig, flown: Scenario = scenario) -> Flight:
         """Our MPC, fresh, on a plant with these options."""
-        controller = mpc_controller(Mpc(robot, mpc_config))
-        return fly(controller, flown, plant, robot, command_latency_s=mpc_config.command_latency_s)
+        return fly_mpc(mpc_config, flown, plant)
 
     nominal = ours(NOMINAL)
     load = os.getloadavg()[0]  # over the last minute: while our step times were taken

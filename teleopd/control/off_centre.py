@@ -68,9 +68,11 @@ class OffCentreTorque:
             abs(t) / most for t, most in zip(self.torque(force_n), self._most_nm, strict=True)
         )
         if over > 1.0:
-            self.offset_m = (
-                self.offset_m[0] / over,
-                self.offset_m[1] / over,
-                self.offset_m[2] / over,
-            )
-            self.body_nm = (self.body_nm[0] / over, self.body_nm[1] / over, self.body_nm[2] / over)
+            self.offset_m = _divided(self.offset_m, over)
+            self.body_nm = _divided(self.body_nm, over)
+
+
+def _divided(v: Vec3f, by: float) -> Vec3f:
+    """v / by on Python floats."""
+    x, y, z = v
+    return (x / by, y / by, z / by)
