@@ -88,6 +88,35 @@ def test_float_dynamics_equal_numpys_vector_form_at_random_states() -> None:
         assert np.allclose(MODEL.dynamics(x, u), numpy_rates(x, u), rtol=1e-13, atol=1e-13)
 
 
+def numpy_step(x: np.ndarray, u: np.ndarray, dt: float, d: np.ndarray) -> np.ndarray:
+    """RK4 as numpy vector operations: the plain form RobotModel.step computes on floats."""
+
+    def rate(x: np.ndarray) -> np.ndarray:
+        xdot = MODEL.dynamics(x, u)
+        xdot[3:6] += d[:3]
+        xdot[10:13] += d[3:]
+        return xdot
+
+    k1 = rate(x)
+    k2 = rate(x + 0.5 * dt * k1)
+    k3 = rate(x + 0.5 * dt * k2)
+    k4 = rate(x + dt * k3)
+    out = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    out[6:10] /= np.linalg.norm(out[6:10])
+    return out
+
+
+def test_the_float_rk4_step_is_the_numpy_forms_to_the_bit() -> None:
+    # A lockstep flight's prediction steps must not change with the form (docs replay them).
+    rng = np.random.default_rng(17)
+    for _ in range(200):
+        x, u = random_point(rng)
+        d = rng.normal(0.0, 1.0, 6)
+        dt = float(rng.uniform(1e-3, 0.02))
+        assert np.array_equal(MODEL.step(x, u, dt, d), numpy_step(x, u, dt, d))
+        assert np.array_equal(MODEL.step(x, u, dt), numpy_step(x, u, dt, np.zeros(6)))
+
+
 def test_free_fall_is_a_parabola() -> None:
     x = MODEL.hover_state(np.zeros(3))
     x = MODEL.step(x, np.zeros(INPUT_DIM), 0.5)  # RK4 is exact for a quadratic

@@ -39,6 +39,7 @@ V = slice(3, 6)
 Q = slice(6, 10)
 W = slice(10, 13)
 S = slice(13, 17)
+_DISTURBED_ROWS = (*range(V.start, V.stop), *range(W.start, W.stop))  # where d adds to x-dot
 # Slices of the input u.
 THRUST = slice(0, 4)
 SERVO_CMD = slice(4, 8)
@@ -73,8 +74,13 @@ class Ops:
     stack: Callable[[Sequence[Vec]], Vec]  # scalars into one vector, in order
 
 
-NUMPY_OPS = Ops(math.cos, math.sin, np.ndarray.tolist, np.array)
-"""Ops of numpy arrays: rates computes on their components as Python floats."""
+def _as_is(v: Vec) -> Vec:
+    """A list of floats is already its scalars (FLOAT_OPS's split and stack)."""
+    return v
+
+
+FLOAT_OPS = Ops(math.cos, math.sin, _as_is, _as_is)
+"""Ops of lists of Python floats: RobotModel.dynamics and step compute on these."""
 
 
 def skew(v: Array) -> Array:
@@ -199,8 +205,8 @@ class RobotModel:
     def rates(self, ops: Ops, x: Vec, u: Vec) -> Vec:
         """x-dot (17) for state x and input u, with ops' backend (numpy or CasADi symbols).
 
-        The one definition of the dynamics: RobotModel.dynamics evaluates it on numpy arrays
-        (as Python floats: docs/performance.md#model) and the reference NMPC on CasADi columns.
+        The one definition of the dynamics: RobotModel.dynamics and step evaluate it on Python
+        floats (FLOAT_OPS: docs/performance.md#model) and the reference NMPC on CasADi columns.
         Rotation and
         quaternion rate are written with cross products, R(q) f = f + q_w k + vec(q) × k with
         k = 2 vec(q) × f.
@@ -252,10 +258,14 @@ class RobotModel:
 
     def dynamics(self, x: Array, u: Array, d: Array | None = None) -> Array:
         """x-dot (17) for state x, input u and optional disturbance accelerations d (6)."""
-        xdot: Array = self.rates(NUMPY_OPS, x, u)
+        return np.array(self._rates_f(x.tolist(), u.tolist(), None if d is None else d.tolist()))
+
+    def _rates_f(self, x: list[float], u: list[float], d: list[float] | None) -> list[float]:
+        """x-dot (17) as dynamics, on lists of floats (d: the disturbance accelerations)."""
+        xdot: list[float] = self.rates(FLOAT_OPS, x, u)
         if d is not None:
-            xdot[V] += d[:3]
-            xdot[W] += d[3:]
+            for row, value in zip(_DISTURBED_ROWS, d, strict=True):
+                xdot[row] += value
         return xdot
 
     def jacobians(self, x: Array, u: Array) -> tuple[Array, Array]:
@@ -310,12 +320,26 @@ class RobotModel:
         return x
 
     def step(self, x: Array, u: Array, dt: float, d: Array | None = None) -> Array:
-        """One RK4 step of length dt with u held, quaternion renormalised afterwards."""
-        k1 = self.dynamics(x, u, d)
-        k2 = self.dynamics(x + 0.5 * dt * k1, u, d)
-        k3 = self.dynamics(x + 0.5 * dt * k2, u, d)
-        k4 = self.dynamics(x + dt * k3, u, d)
-        out = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        """One RK4 step of length dt with u held, quaternion renormalised afterwards.
+
+        Its stages run on Python floats, each operation in the order the numpy form
+        x + (dt / 6) (k1 + 2 k2 + 2 k3 + k4) takes it, so the result is the same to the bit
+        and faster (docs/performance.md#model; tests/test_model.py checks it).
+        """
+        xs, us = x.tolist(), u.tolist()
+        ds = None if d is None else d.tolist()
+        half = 0.5 * dt
+        k1 = self._rates_f(xs, us, ds)
+        k2 = self._rates_f([a + half * k for a, k in zip(xs, k1, strict=True)], us, ds)
+        k3 = self._rates_f([a + half * k for a, k in zip(xs, k2, strict=True)], us, ds)
+        k4 = self._rates_f([a + dt * k for a, k in zip(xs, k3, strict=True)], us, ds)
+        sixth = dt / 6.0
+        out = np.array(
+            [
+                a + sixth * (((r1 + 2.0 * r2) + 2.0 * r3) + r4)
+                for a, r1, r2, r3, r4 in zip(xs, k1, k2, k3, k4, strict=True)
+            ]
+        )
         out[Q] /= np.linalg.norm(out[Q])
         return out
 
