@@ -239,9 +239,11 @@ class MavlinkCodec:
         return self._mav.signing.secret_key is not None
 
     def _sync_signing_clock(self, now: float) -> None:
-        """Raise pymavlink's signing timestamp to now's (it then counts up by one per frame)."""
+        """Raise pymavlink's signing timestamp to now's (it then counts up by one per frame);
+        unsigned, pymavlink reads no timestamp, so nothing is done."""
         signing = self._mav.signing
-        signing.timestamp = max(signing.timestamp, signing_timestamp(now + self._unix_offset_s))
+        if signing.secret_key is not None:
+            signing.timestamp = max(signing.timestamp, signing_timestamp(now + self._unix_offset_s))
 
     def time_boot_ms(self, now: float) -> int:
         """Milliseconds since boot_time, as the uint32 the messages carry."""
@@ -258,8 +260,10 @@ class MavlinkCodec:
         self._sync_signing_clock(now)
         messages: list[MavMessage] = []
         chunk = bytes(data)
+        signing = self._mav.signing
         while True:
-            streams = dict(self._mav.signing.stream_timestamps)
+            # A refused signed frame must not advance its stream (unsigned: none are kept).
+            streams = None if signing.secret_key is None else dict(signing.stream_timestamps)
             try:
                 msg = self._mav.parse_char(chunk)
             except Exception:
@@ -273,7 +277,8 @@ class MavlinkCodec:
             if reason is None:
                 messages.append(msg)
             else:
-                self._mav.signing.stream_timestamps = streams
+                if streams is not None:
+                    signing.stream_timestamps = streams
                 self.rejections[reason] += 1
         if self._mav.buf_len() > 0:
             self.rejections["truncated"] += 1
