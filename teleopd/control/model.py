@@ -200,7 +200,24 @@ class RobotModel:
 
     def wrench(self, thrust: Array, servo: Array) -> Array:
         """Body [force (3), torque (3)] of thrusts (4) at servo angles (4), as Airframe.wrench."""
-        return self._wz @ (thrust * np.cos(servo)) + self._wt @ (thrust * np.sin(servo))
+        return np.array(self._body_wrench(FLOAT_OPS, thrust.tolist(), servo.tolist()))
+
+    def _body_wrench(self, ops: Ops, thrust: Sequence[Vec], servo: Sequence[Vec]) -> list[Vec]:
+        """The body wrench [Wz Wt] [T cos(a), T sin(a)] (6) with ops' backend.
+
+        Each 4-term sum is paired as OpenBLAS pairs numpy's 6x4 product, so on floats it equals
+        that product to the bit (else to rounding).
+        """
+        t0, t1, t2, t3 = thrust
+        a0, a1, a2, a3 = servo
+        cos, sin = ops.cos, ops.sin
+        z0, z1, z2, z3 = t0 * cos(a0), t1 * cos(a1), t2 * cos(a2), t3 * cos(a3)
+        s0, s1, s2, s3 = t0 * sin(a0), t1 * sin(a1), t2 * sin(a2), t3 * sin(a3)
+        return [
+            ((r0 * z0 + r2 * z2) + (r1 * z1 + r3 * z3))
+            + ((r4 * s0 + r6 * s2) + (r5 * s1 + r7 * s3))
+            for r0, r1, r2, r3, r4, r5, r6, r7 in self._wrench_rows
+        ]
 
     def rates(self, ops: Ops, x: Vec, u: Vec) -> Vec:
         """x-dot (17) for state x and input u, with ops' backend (numpy or CasADi symbols).
@@ -213,16 +230,7 @@ class RobotModel:
         """
         _, _, _, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, a0, a1, a2, a3 = ops.split(x)
         t0, t1, t2, t3, c0, c1, c2, c3 = ops.split(u)
-        cos, sin = ops.cos, ops.sin
-        z0, z1, z2, z3 = t0 * cos(a0), t1 * cos(a1), t2 * cos(a2), t3 * cos(a3)
-        s0, s1, s2, s3 = t0 * sin(a0), t1 * sin(a1), t2 * sin(a2), t3 * sin(a3)
-        # The body wrench [Wz Wt] [T cos(a), T sin(a)]: each 4-term sum paired as OpenBLAS
-        # pairs numpy's 6x4 product here, so it equals RobotModel.wrench's (else to rounding).
-        fx, fy, fz, mx, my, mz = [
-            ((r0 * z0 + r2 * z2) + (r1 * z1 + r3 * z3))
-            + ((r4 * s0 + r6 * s2) + (r5 * s1 + r7 * s3))
-            for r0, r1, r2, r3, r4, r5, r6, r7 in self._wrench_rows
-        ]
+        fx, fy, fz, mx, my, mz = self._body_wrench(ops, (t0, t1, t2, t3), (a0, a1, a2, a3))
         kx, ky, kz = 2.0 * (qy * fz - qz * fy), 2.0 * (qz * fx - qx * fz), 2.0 * (qx * fy - qy * fx)
         m, (jx, jy, jz), tau = self.mass, self._inertia, self.servo_tau
         hx, hy, hz = jx * wx, jy * wy, jz * wz  # the angular momentum
