@@ -220,13 +220,12 @@ class RobotModel:
         ]
 
     def rates(self, ops: Ops, x: Vec, u: Vec) -> Vec:
-        """x-dot (17) for state x and input u, with ops' backend (numpy or CasADi symbols).
+        """x-dot (17) for state x and input u, with ops' backend (Python floats or CasADi).
 
         The one definition of the dynamics: RobotModel.dynamics and step evaluate it on Python
         floats (FLOAT_OPS: docs/performance.md#model) and the reference NMPC on CasADi columns.
-        Rotation and
-        quaternion rate are written with cross products, R(q) f = f + q_w k + vec(q) × k with
-        k = 2 vec(q) × f.
+        Rotation and quaternion rate are written with cross products, R(q) f = f + q_w k +
+        vec(q) × k with k = 2 vec(q) × f.
         """
         _, _, _, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, a0, a1, a2, a3 = ops.split(x)
         t0, t1, t2, t3, c0, c1, c2, c3 = ops.split(u)
